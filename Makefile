@@ -1,0 +1,32 @@
+# Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
+# Both create .venv/ (the pinned CPU torch wheel first, so pip never pulls a CUDA build).
+VENV := .venv
+BIN := $(VENV)/bin
+TORCH := torch==2.13.0
+
+.PHONY: demo test bench example clean
+
+$(BIN)/annotate: pyproject.toml
+	python3 -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet $(TORCH)
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $@
+
+demo: $(BIN)/annotate
+	$(BIN)/annotate ingest examples/pair_0000/query.mp4 --out demo_out
+	$(BIN)/annotate ingest examples/pair_0000/reference.mp4 --out demo_out --keyframes 32
+
+test: $(BIN)/annotate
+	$(BIN)/python -m pytest -q
+
+bench: $(BIN)/annotate
+	taskset -c 0 $(BIN)/annotate bench synth --pairs 3
+
+# Regenerates the committed example (deterministic for the seed).
+example: $(BIN)/annotate
+	rm -rf examples/pair_0000
+	$(BIN)/annotate -q synth --out examples --pairs 1 --seed 7
+
+clean:
+	rm -rf demo_out

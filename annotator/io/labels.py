@@ -1,0 +1,119 @@
+"""The label folder: what ``annotate pair`` writes, what the generator writes as ground truth,
+and what ``annotate score`` reads.
+
+    labels.json             {"version", "source", "size": [W, H], "objects": {id: {...}},
+                             "frames": [{"frame": i, "name": "000123", "objects": {id: pixels}}]}
+    masks/000123.png        binary change mask of query frame 123 (0 / 255, 8-bit grey)
+    instances/000123.png    palette PNG: pixel value = id of the changed object (0 = unchanged)
+
+Frame numbers are indices into the query recording as given (before any sampling).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from annotator.errors import InputError
+from annotator.io.atomic import write_image, write_json
+
+LABELS_VERSION = 1
+
+
+def frame_name(frame: int) -> str:
+    return f"{frame:06d}"
+
+
+def palette() -> list[int]:
+    """256 distinct colours (0 black), golden-ratio hues: neighbouring ids look different."""
+    import colorsys
+
+    out = [0, 0, 0]
+    for i in range(1, 256):
+        r, g, b = colorsys.hsv_to_rgb((i * 0.618034) % 1.0, 0.65 + 0.35 * (i % 2), 0.95)
+        out += [int(255 * r), int(255 * g), int(255 * b)]
+    return out
+
+
+class LabelWriter:
+    """Writes one label folder frame by frame; ``labels.json`` is written last by ``close``."""
+
+    def __init__(self, out_dir: Path, size: tuple[int, int], objects: dict[int, dict], source: str):
+        self.out = Path(out_dir)
+        (self.out / "masks").mkdir(parents=True, exist_ok=True)
+        (self.out / "instances").mkdir(parents=True, exist_ok=True)
+        self.size, self.objects, self.source = size, objects, source
+        self.frames: list[dict] = []
+        self._palette = palette()
+
+    def add(self, frame: int, instances: np.ndarray, mask: np.ndarray | None = None) -> None:
+        """``instances``: (H, W) ids of changed objects (0 = none); ``mask`` defaults to ids > 0."""
+        if instances.shape[::-1] != tuple(self.size):
+            raise ValueError(f"label of frame {frame} is {instances.shape[::-1]}, expected {self.size}")
+        if instances.max(initial=0) > 255:
+            raise ValueError("object ids in a label folder must be <= 255")
+        ids = instances.astype(np.uint8)
+        mask = ids > 0 if mask is None else mask.astype(bool)
+        name = frame_name(frame)
+        write_image(self.out / "masks" / f"{name}.png", mask.astype(np.uint8) * 255)
+        img = Image.fromarray(ids, mode="P")
+        img.putpalette(self._palette)
+        path = self.out / "instances" / f"{name}.png"
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
+        img.save(tmp)
+        os.replace(tmp, path)
+        present, counts = np.unique(ids[ids > 0], return_counts=True)
+        self.frames.append({"frame": int(frame), "name": name,
+                            "objects": {str(int(i)): int(c) for i, c in zip(present, counts)}})
+
+    def close(self) -> Path:
+        meta = {"version": LABELS_VERSION, "source": self.source, "size": list(self.size),
+                "objects": {str(k): v for k, v in self.objects.items()},
+                "frames": sorted(self.frames, key=lambda f: f["frame"])}
+        write_json(self.out / "labels.json", meta)
+        return self.out / "labels.json"
+
+
+@dataclass
+class LabelSet:
+    """A label folder opened for reading."""
+
+    root: Path
+    size: tuple[int, int]
+    objects: dict[int, dict]
+    frames: list[int]
+    source: str
+
+    @classmethod
+    def open(cls, root: Path) -> "LabelSet":
+        root = Path(root)
+        index = root / "labels.json"
+        if not index.is_file():
+            raise InputError(f"{root}: not a label folder (no labels.json); pass the folder that "
+                             "'annotate pair' or 'annotate synth' (its gt/ folder) wrote")
+        try:
+            meta = json.loads(index.read_text())
+            return cls(root, tuple(meta["size"]), {int(k): v for k, v in meta["objects"].items()},
+                       [int(f["frame"]) for f in meta["frames"]], meta.get("source", ""))
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{index}: malformed labels.json ({e}); regenerate the labels") from None
+
+    def mask(self, frame: int) -> np.ndarray:
+        return self._read(self.root / "masks" / f"{frame_name(frame)}.png") > 0
+
+    def instances(self, frame: int) -> np.ndarray:
+        return self._read(self.root / "instances" / f"{frame_name(frame)}.png")
+
+    def _read(self, path: Path) -> np.ndarray:
+        try:
+            arr = np.asarray(Image.open(path))
+        except (OSError, ValueError):
+            raise InputError(f"{path}: missing or unreadable label image; regenerate the labels") from None
+        if arr.shape[::-1] != tuple(self.size):
+            raise InputError(f"{path}: size {arr.shape[::-1]} differs from labels.json size {self.size}")
+        return arr

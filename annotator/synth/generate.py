@@ -1,0 +1,201 @@
+"""Stage: generate synthetic VSCD pairs with exact ground truth (``annotate synth``).
+
+Each pair is one procedural room in two states (reference, query) plus the auxiliary state
+(every object of both), recorded along three camera paths. Ground truth for query frame t is
+the set of pixels where the surface seen from the query camera *in the auxiliary state* belongs
+to a changed object, which makes occlusion exact (the paper's definition).
+
+Pair folder (see the README):
+
+    meta.json                      configuration, seed, object table, lighting, paths
+    reference.mp4 query.mp4 auxiliary.mp4    (or reference/000000.png ... with format=frames)
+    gt/labels.json gt/masks/ gt/instances/   the change labels, in annotate pair's layout
+    gt/cameras.json                intrinsics and per-frame cam_from_world of every recording
+    gt/depth/<rec>/000000.png      uint16 depth in millimetres (0 = none)
+    gt/instance/<rec>/000000.png   uint16 instance ids (objects 1-255, structure >= 1000)
+  where <rec> is reference, query, auxiliary, or query_auxiliary_state (the auxiliary state
+  seen along the query path: the render the labels come from).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from annotator.geometry import PinholeCamera
+from annotator.io.atomic import atomic_dir, write_image, write_json
+from annotator.io.labels import LabelWriter
+from annotator.synth import nuisance, trajectory
+from annotator.synth.layout import Room, make_room
+from annotator.synth.render import SceneGeometry, rasterize, shade
+
+GENERATOR_VERSION = 1
+RECORDINGS = ("reference", "query", "auxiliary")
+
+confs = {
+    "default": {
+        "size": [320, 240], "hfov_deg": 60.0, "fps": 15.0,
+        "frames": [60, 120],  # per recording, drawn independently
+        "changes": [3, 10], "objects": [12, 30],
+        "viewpoint": 0.5, "sweep_deg": 240.0, "aux_perturbation": 0.08,
+        "lighting_change": 0.15, "noise_std": 1.0, "motion_blur": 0.0, "jpeg_quality": 0,
+        "format": "video",
+    },
+    "hard": {
+        "size": [640, 480], "hfov_deg": 60.0, "fps": 15.0,
+        "frames": [120, 200],
+        "changes": [15, 25], "objects": [28, 40],
+        "viewpoint": 1.0, "sweep_deg": 300.0, "aux_perturbation": 0.15,
+        "lighting_change": 1.0, "noise_std": 3.0, "motion_blur": 0.5, "jpeg_quality": 60,
+        "format": "video",
+    },
+}
+
+
+def make_conf(preset: str = "default", **overrides) -> dict:
+    """A preset with overrides (None values are ignored)."""
+    conf = copy.deepcopy(confs[preset])
+    conf["preset"] = preset
+    conf.update({k: v for k, v in overrides.items() if v is not None})
+    return conf
+
+
+def pair_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """Pair ``index`` of a run with ``seed`` is the same whatever --pairs is."""
+    return np.random.SeedSequence([int(seed), int(index)])
+
+
+def _conf_hash(conf: dict, seed: int, index: int) -> str:
+    blob = json.dumps({"conf": conf, "seed": seed, "index": index, "v": GENERATOR_VERSION}, sort_keys=True)
+    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+class _RecordingWriter:
+    def __init__(self, root: Path, name: str, fmt: str, fps: float, size: tuple[int, int]):
+        self.fmt = fmt
+        if fmt == "video":
+            self.path = root / f"{name}.mp4"
+            self.video = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, tuple(size))
+            if not self.video.isOpened():
+                raise RuntimeError("OpenCV cannot write mp4 video here; use format=frames")
+        else:
+            self.path = root / name
+            self.path.mkdir()
+        self.n = 0
+
+    def write(self, rgb: np.ndarray) -> None:
+        if self.fmt == "video":
+            self.video.write(np.ascontiguousarray(rgb[..., ::-1]))
+        else:
+            write_image(self.path / f"{self.n:06d}.png", rgb)
+        self.n += 1
+
+    def close(self) -> None:
+        if self.fmt == "video":
+            self.video.release()
+
+
+def _save_maps(gt: Path, rec: str, i: int, depth: np.ndarray, instance: np.ndarray) -> None:
+    mm = np.where(np.isfinite(depth), np.round(depth * 1000), 0).clip(0, 65535).astype(np.uint16)
+    write_image(gt / "depth" / rec / f"{i:06d}.png", mm)
+    write_image(gt / "instance" / rec / f"{i:06d}.png", instance.astype(np.uint16))
+
+
+def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool) -> dict:
+    rng = np.random.default_rng(pair_seed(seed, index))
+    room: Room = make_room(rng, conf)
+    camera = PinholeCamera.from_fov(*conf["size"], conf["hfov_deg"])
+    ref_path = trajectory.random_path(rng, room.size, conf["sweep_deg"])
+    query_path = trajectory.varied_path(rng, ref_path, conf["viewpoint"], room.size)
+    aux_path = dataclasses.replace(query_path, speed_wobble=float(rng.uniform(0, 0.5)), phase=float(rng.uniform(0, 2 * np.pi)))
+    lo, hi = conf["frames"]
+    n = {r: int(rng.integers(lo, hi + 1)) for r in RECORDINGS}
+    poses = {"reference": trajectory.poses(ref_path, n["reference"]),
+             "query": trajectory.poses(query_path, n["query"]),
+             "auxiliary": trajectory.poses(aux_path, n["auxiliary"], conf["aux_perturbation"], rng)}
+    light_ref = nuisance.random_lighting(rng, room.size, None, 0.0)
+    light_query = nuisance.random_lighting(rng, room.size, light_ref, conf["lighting_change"])
+    lights = {"reference": light_ref, "query": light_query,
+              "auxiliary": nuisance.random_lighting(rng, room.size, light_query, 0.3 * conf["lighting_change"])}
+    specs = {"reference": ref_path, "query": query_path, "auxiliary": aux_path}
+    gt = out / "gt"
+    for rec in (*RECORDINGS, "query_auxiliary_state"):
+        (gt / "depth" / rec).mkdir(parents=True)
+        (gt / "instance" / rec).mkdir(parents=True)
+    changed = room.changed_ids
+    labels = LabelWriter(gt, tuple(conf["size"]),
+                         {i: {"kind": k, "label": f"object {i}"} for i, k in changed.items()},
+                         source=f"synthetic ground truth (annotate synth, seed {seed}, pair {index})")
+    only_in_aux = SceneGeometry(room.objects_only_in_auxiliary("query"))
+    changed_lut = np.zeros(65536, np.uint8)
+    for i in changed:
+        changed_lut[i] = i
+    noise_rng = np.random.default_rng(pair_seed(seed, index).spawn(1)[0])
+    recordings = {}
+    for rec in RECORDINGS:
+        geometry = SceneGeometry(room.solids(rec))
+        writer = _RecordingWriter(out, rec, conf["format"], conf["fps"], tuple(conf["size"]))
+        P = poses[rec]
+        for i in tqdm(range(len(P)), desc=f"pair {index:04d} {rec}", leave=False, disable=not progress):
+            buf = rasterize(camera, P[i], geometry)
+            rgb = shade(buf, camera, P[i], room.textures, lights[rec])
+            if conf["motion_blur"] > 0 and i + 1 < len(P):
+                rgb = nuisance.motion_blur(rgb, camera, P[i], P[i + 1], buf.depth, conf["motion_blur"])
+            writer.write(nuisance.sensor(rgb, noise_rng, conf["noise_std"], conf["jpeg_quality"]))
+            _save_maps(gt, rec, i, buf.depth, buf.instance)
+            if rec == "query":  # composite the auxiliary-only objects: the all-objects view
+                rasterize(camera, P[i], only_in_aux, into=buf)
+                _save_maps(gt, "query_auxiliary_state", i, buf.depth, buf.instance)
+                labels.add(i, changed_lut[buf.instance])
+        writer.close()
+        recordings[rec] = {"path": writer.path.name, "frames": len(P), "fps": conf["fps"],
+                           "lighting": lights[rec].to_dict(), "path_spec": specs[rec].to_dict()}
+    labels.close()
+    write_json(gt / "cameras.json", {"camera": camera.to_dict(), "convention": "cam_from_world, OpenCV axes, world z up",
+                                     **{rec: poses[rec].round(8).tolist() for rec in RECORDINGS}})
+    kinds = list(changed.values())
+    relocations = sum(1 for o in room.objects if o.twin is not None) // 2
+    return {
+        "generator": f"vscd-annotator synth v{GENERATOR_VERSION}", "seed": seed, "pair": index,
+        "conf": conf, "conf_hash": _conf_hash(conf, seed, index),
+        "size": conf["size"], "camera": camera.to_dict(), "room_size": room.size.round(4).tolist(),
+        "recordings": recordings,
+        "changes": {"total": len(changed), "appeared": kinds.count("appeared"),
+                    "disappeared": kinds.count("disappeared"), "relocations": relocations},
+        "objects": [o.record() for o in room.objects],
+    }
+
+
+def main(conf: dict, out_dir: Path, pairs: int = 1, seed: int = 0, progress: bool = True) -> list[Path]:
+    """Generate ``pairs`` pair folders ``out_dir/pair_0000 ...``; existing complete pairs made
+    with the same configuration and seed are kept (a rerun does no work)."""
+    out_dir = Path(out_dir)
+    done = []
+    for index in range(pairs):
+        final = out_dir / f"pair_{index:04d}"
+        meta_path = final / "meta.json"
+        if meta_path.is_file():
+            try:
+                if json.loads(meta_path.read_text()).get("conf_hash") == _conf_hash(conf, seed, index):
+                    done.append(final)
+                    continue
+            except ValueError:
+                pass
+        t0 = time.perf_counter()
+        with atomic_dir(final) as tmp:
+            meta = _generate_pair(conf, seed, index, tmp, progress)
+            write_json(tmp / "meta.json", meta)
+        if progress:
+            c = meta["changes"]
+            print(f"{final}: {c['total']} changes ({c['appeared']} appeared, {c['disappeared']} disappeared), "
+                  f"frames {[r['frames'] for r in meta['recordings'].values()]}, {time.perf_counter() - t0:.1f} s")
+        done.append(final)
+    return done
