@@ -5,7 +5,6 @@ import pytest
 
 from annotator.geometry import PinholeCamera, look_at
 from annotator.synth import generate, trajectory
-from annotator.synth.layout import make_room
 from annotator.synth.primitives import box
 from annotator.synth.render import Lighting, SceneGeometry, rasterize, shade
 from annotator.synth.textures import TextureBank
@@ -14,7 +13,7 @@ from raycast import raycast
 
 @pytest.fixture(scope="module")
 def room():
-    return make_room(np.random.default_rng(11), generate.make_conf("default"))
+    return generate.build_scene(generate.make_conf("default"), seed=11, index=0).room
 
 
 def _views(room, n=4):

@@ -34,8 +34,8 @@ from annotator.geometry import PinholeCamera
 from annotator.io.atomic import atomic_dir, write_image, write_json
 from annotator.io.labels import LabelWriter
 from annotator.synth import nuisance, trajectory
-from annotator.synth.layout import Room, make_room
-from annotator.synth.render import SceneGeometry, rasterize, shade
+from annotator.synth.layout import Room, make_room, populate
+from annotator.synth.render import Lighting, SceneGeometry, rasterize, shade
 
 GENERATOR_VERSION = 1
 RECORDINGS = ("reference", "query", "auxiliary")
@@ -109,23 +109,57 @@ def _save_maps(gt: Path, rec: str, i: int, depth: np.ndarray, instance: np.ndarr
     write_image(gt / "instance" / rec / f"{i:06d}.png", instance.astype(np.uint16))
 
 
-def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool) -> dict:
+@dataclasses.dataclass
+class PairScene:
+    """Everything that defines one pair before rendering (rebuildable from conf, seed, index)."""
+
+    room: Room
+    camera: PinholeCamera
+    paths: dict[str, trajectory.PathSpec]
+    poses: dict[str, np.ndarray]  # recording -> (n, 4, 4) cam_from_world
+    lights: dict[str, Lighting]
+
+
+def _seen_by(camera: PinholeCamera, poses: np.ndarray, max_depth: float = 4.5):
+    """``seen(xyz)``: the point is well inside the view of at least 10% of the frames."""
+    R, t = poses[:, :3, :3], poses[:, :3, 3]
+    need = max(2, int(np.ceil(0.1 * len(poses))))
+
+    def seen(p: np.ndarray) -> bool:
+        pc = R @ p + t
+        z = pc[:, 2]
+        x = camera.fx * pc[:, 0] / np.maximum(z, 1e-6)
+        y = camera.fy * pc[:, 1] / np.maximum(z, 1e-6)
+        ok = (z > 0.3) & (z < max_depth) & (np.abs(x) < 0.4 * camera.width) & (np.abs(y) < 0.4 * camera.height)
+        return int(ok.sum()) >= need
+
+    return seen
+
+
+def build_scene(conf: dict, seed: int, index: int) -> PairScene:
     rng = np.random.default_rng(pair_seed(seed, index))
-    room: Room = make_room(rng, conf)
+    room = make_room(rng)
     camera = PinholeCamera.from_fov(*conf["size"], conf["hfov_deg"])
     ref_path = trajectory.random_path(rng, room.size, conf["sweep_deg"])
     query_path = trajectory.varied_path(rng, ref_path, conf["viewpoint"], room.size)
-    aux_path = dataclasses.replace(query_path, speed_wobble=float(rng.uniform(0, 0.5)), phase=float(rng.uniform(0, 2 * np.pi)))
+    aux_path = dataclasses.replace(query_path, speed_wobble=float(rng.uniform(0, 0.5)),
+                                   phase=float(rng.uniform(0, 2 * np.pi)))
     lo, hi = conf["frames"]
     n = {r: int(rng.integers(lo, hi + 1)) for r in RECORDINGS}
     poses = {"reference": trajectory.poses(ref_path, n["reference"]),
              "query": trajectory.poses(query_path, n["query"]),
              "auxiliary": trajectory.poses(aux_path, n["auxiliary"], conf["aux_perturbation"], rng)}
+    populate(rng, conf, room, _seen_by(camera, poses["query"]), _seen_by(camera, poses["reference"]))
     light_ref = nuisance.random_lighting(rng, room.size, None, 0.0)
     light_query = nuisance.random_lighting(rng, room.size, light_ref, conf["lighting_change"])
     lights = {"reference": light_ref, "query": light_query,
               "auxiliary": nuisance.random_lighting(rng, room.size, light_query, 0.3 * conf["lighting_change"])}
-    specs = {"reference": ref_path, "query": query_path, "auxiliary": aux_path}
+    return PairScene(room, camera, {"reference": ref_path, "query": query_path, "auxiliary": aux_path}, poses, lights)
+
+
+def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool) -> dict:
+    scene = build_scene(conf, seed, index)
+    room, camera, poses, lights = scene.room, scene.camera, scene.poses, scene.lights
     gt = out / "gt"
     for rec in (*RECORDINGS, "query_auxiliary_state"):
         (gt / "depth" / rec).mkdir(parents=True)
@@ -157,7 +191,7 @@ def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool)
                 labels.add(i, changed_lut[buf.instance])
         writer.close()
         recordings[rec] = {"path": writer.path.name, "frames": len(P), "fps": conf["fps"],
-                           "lighting": lights[rec].to_dict(), "path_spec": specs[rec].to_dict()}
+                           "lighting": lights[rec].to_dict(), "path_spec": scene.paths[rec].to_dict()}
     labels.close()
     write_json(gt / "cameras.json", {"camera": camera.to_dict(), "convention": "cam_from_world, OpenCV axes, world z up",
                                      **{rec: poses[rec].round(8).tolist() for rec in RECORDINGS}})

@@ -59,6 +59,7 @@ class Room:
     size: np.ndarray
     textures: tx.TextureBank
     structure: list[Solid]  # room, furniture, posters: identical in every state
+    surfaces: list[Surface]  # where objects can stand
     objects: list[SceneObject] = field(default_factory=list)
 
     def solids(self, state: str) -> list[Solid]:
@@ -116,7 +117,7 @@ def _furniture(rng: np.random.Generator, kind: str, instance: int, centre_xy, ya
     return solids, surfaces
 
 
-def _object_solid(rng: np.random.Generator, spec: dict, instance: int, xy, z: float, yaw: float,
+def _object_solid(spec: dict, instance: int, xy, z: float, yaw: float,
                   bank: tx.TextureBank) -> Solid:
     if spec["shape"] == "prism":
         return prism(instance, [xy[0], xy[1], z], spec["radius"], spec["height"], spec["sides"], yaw,
@@ -161,7 +162,8 @@ class _Placer:
         self.p = area / area.sum()
         self.placed: list[tuple[int, np.ndarray, float]] = []  # (surface, xy, radius)
 
-    def place(self, radius: float, height: float, tries: int = 60):
+    def place(self, radius: float, height: float, accept=None, tries: int = 200):
+        """A free spot (xy, z) for a footprint disc, or None; ``accept(xyz)`` may veto spots."""
         for _ in range(tries):
             k = int(self.rng.choice(len(self.surfaces), p=self.p))
             s = self.surfaces[k]
@@ -169,14 +171,16 @@ class _Placer:
                 continue
             local = self.rng.uniform(-(s.half - radius - 0.01), s.half - radius - 0.01)
             xy = s.to_world(local)
+            if accept is not None and not accept(np.array([xy[0], xy[1], s.z + height / 2])):
+                continue
             if all(j != k or np.linalg.norm(xy - q) > radius + r + 0.02 for j, q, r in self.placed):
                 self.placed.append((k, xy, radius))
                 return xy, s.z
         return None
 
 
-def make_room(rng: np.random.Generator, conf: dict) -> Room:
-    """A room with furniture, 10–40 objects and the change set of one pair."""
+def make_room(rng: np.random.Generator) -> Room:
+    """An empty room: walls, furniture along them and posters (objects come with ``populate``)."""
     bank = tx.TextureBank()
     size = np.array([rng.uniform(4.5, 7.0), rng.uniform(4.0, 6.0), rng.uniform(2.5, 3.0)])
     floor = bank.add(tx.wood(rng) if rng.random() < 0.5 else tx.tiles(rng))
@@ -227,12 +231,13 @@ def make_room(rng: np.random.Generator, conf: dict) -> Room:
         structure.append(box(POSTER_ID + k, [xy[0], xy[1], z], [width, 0.01, height], yaw, img,
                              fit={2: (w_img, h_img)}))  # face 2 (+y in the box frame) faces the room
 
-    bank_room = Room(size, bank, structure)
-    _place_objects(rng, conf, bank_room, surfaces)
-    return bank_room
+    return Room(size, bank, structure, surfaces)
 
 
-def _place_objects(rng: np.random.Generator, conf: dict, rm: Room, surfaces: list[Surface]) -> None:
+def populate(rng: np.random.Generator, conf: dict, rm: Room, seen_by_query, seen_by_reference) -> None:
+    """Place the static and changed objects. Changed objects go only where the recordings see
+    them: appeared ones in the query's view, disappeared ones in both (so their absence shows
+    in the query and their presence in the reference). ``seen_by_*(xyz) -> bool``."""
     lo, hi = conf["changes"]
     n_changes = int(rng.integers(lo, hi + 1))
     kinds = []
@@ -245,16 +250,18 @@ def _place_objects(rng: np.random.Generator, conf: dict, rm: Room, surfaces: lis
         count += 2 if kind == "relocate" else 1
     n_objects = int(rng.integers(conf["objects"][0], conf["objects"][1] + 1))
     n_static = max(n_objects - n_changes, 5)
-    placer = _Placer(surfaces, rng)
+    placer = _Placer(rm.surfaces, rng)
     next_id = 1
+    seen_by_both = lambda p: seen_by_query(p) and seen_by_reference(p)  # noqa: E731
+    accept = {"appeared": seen_by_query, "disappeared": seen_by_both, None: None}
 
     def add(spec, states, change=None):
         nonlocal next_id
-        spot = placer.place(spec["footprint"], spec["height"])
+        spot = placer.place(spec["footprint"], spec["height"], accept[change])
         if spot is None:
             return None
         xy, z = spot
-        obj = SceneObject(next_id, spec["shape"], _object_solid(rng, spec, next_id, xy, z, rng.uniform(0, 2 * np.pi), rm.textures),
+        obj = SceneObject(next_id, spec["shape"], _object_solid(spec, next_id, xy, z, rng.uniform(0, 2 * np.pi), rm.textures),
                           set(states), change)
         rm.objects.append(obj)
         next_id += 1
