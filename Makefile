@@ -16,6 +16,7 @@ $(BIN)/annotate: pyproject.toml
 demo: $(BIN)/annotate
 	$(BIN)/annotate ingest examples/pair_0000/query.mp4 --out demo_out
 	$(BIN)/annotate ingest examples/pair_0000/reference.mp4 --out demo_out --keyframes 32
+	$(BIN)/annotate ingest examples/pair_0000/auxiliary.mp4 --out demo_out --stride 2
 
 test: $(BIN)/annotate
 	$(BIN)/python -m pytest -q
@@ -26,7 +27,7 @@ bench: $(BIN)/annotate
 # Regenerates the committed example (deterministic for the seed).
 example: $(BIN)/annotate
 	rm -rf examples/pair_0000
-	$(BIN)/annotate -q synth --out examples --pairs 1 --seed 7
+	$(BIN)/annotate -q synth --out examples --pairs 1 --seed 7 --frames 60-70
 
 clean:
 	rm -rf demo_out

@@ -54,7 +54,7 @@ confs = {
         "frames": [120, 200],
         "changes": [15, 25], "objects": [28, 40],
         "viewpoint": 1.0, "sweep_deg": 300.0, "aux_perturbation": 0.15,
-        "lighting_change": 1.0, "noise_std": 3.0, "motion_blur": 0.5, "jpeg_quality": 60,
+        "lighting_change": 1.0, "noise_std": 3.0, "motion_blur": 0.2, "jpeg_quality": 60,
         "format": "video",
     },
 }
@@ -105,8 +105,9 @@ class _RecordingWriter:
 
 def _save_maps(gt: Path, rec: str, i: int, depth: np.ndarray, instance: np.ndarray) -> None:
     mm = np.where(np.isfinite(depth), np.round(depth * 1000), 0).clip(0, 65535).astype(np.uint16)
-    write_image(gt / "depth" / rec / f"{i:06d}.png", mm)
-    write_image(gt / "instance" / rec / f"{i:06d}.png", instance.astype(np.uint16))
+    png = [cv2.IMWRITE_PNG_COMPRESSION, 6]  # ~3x smaller than OpenCV's default level, ~5 ms a map
+    write_image(gt / "depth" / rec / f"{i:06d}.png", mm, png)
+    write_image(gt / "instance" / rec / f"{i:06d}.png", instance.astype(np.uint16), png)
 
 
 @dataclasses.dataclass
@@ -121,9 +122,9 @@ class PairScene:
 
 
 def _seen_by(camera: PinholeCamera, poses: np.ndarray, max_depth: float = 4.5):
-    """``seen(xyz)``: the point is well inside the view of at least 10% of the frames."""
+    """``seen(xyz)``: the point is well inside the view of at least 5% of the frames."""
     R, t = poses[:, :3, :3], poses[:, :3, 3]
-    need = max(2, int(np.ceil(0.1 * len(poses))))
+    need = max(1, int(np.ceil(0.05 * len(poses))))
 
     def seen(p: np.ndarray) -> bool:
         pc = R @ p + t
@@ -202,7 +203,7 @@ def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool)
         "conf": conf, "conf_hash": _conf_hash(conf, seed, index),
         "size": conf["size"], "camera": camera.to_dict(), "room_size": room.size.round(4).tolist(),
         "recordings": recordings,
-        "changes": {"total": len(changed), "appeared": kinds.count("appeared"),
+        "changes": {"requested": room.changes_requested, "total": len(changed), "appeared": kinds.count("appeared"),
                     "disappeared": kinds.count("disappeared"), "relocations": relocations},
         "objects": [o.record() for o in room.objects],
     }

@@ -61,6 +61,7 @@ class Room:
     structure: list[Solid]  # room, furniture, posters: identical in every state
     surfaces: list[Surface]  # where objects can stand
     objects: list[SceneObject] = field(default_factory=list)
+    changes_requested: int = 0  # drawn by populate; fewer are placed only when no seen spot is free
 
     def solids(self, state: str) -> list[Solid]:
         """All solids of a state: "reference", "query" or "auxiliary"."""
@@ -162,7 +163,7 @@ class _Placer:
         self.p = area / area.sum()
         self.placed: list[tuple[int, np.ndarray, float]] = []  # (surface, xy, radius)
 
-    def place(self, radius: float, height: float, accept=None, tries: int = 200):
+    def place(self, radius: float, height: float, accept=None, tries: int = 400):
         """A free spot (xy, z) for a footprint disc, or None; ``accept(xyz)`` may veto spots."""
         for _ in range(tries):
             k = int(self.rng.choice(len(self.surfaces), p=self.p))
@@ -248,6 +249,7 @@ def populate(rng: np.random.Generator, conf: dict, rm: Room, seen_by_query, seen
             continue
         kinds.append(kind)
         count += 2 if kind == "relocate" else 1
+    rm.changes_requested = n_changes
     n_objects = int(rng.integers(conf["objects"][0], conf["objects"][1] + 1))
     n_static = max(n_objects - n_changes, 5)
     placer = _Placer(rm.surfaces, rng)
@@ -279,5 +281,12 @@ def populate(rng: np.random.Generator, conf: dict, rm: Room, seen_by_query, seen
                 new = add(spec, {"query"}, APPEARED)
                 if new is not None:
                     old.twin, new.twin = new.id, old.id
+    for _ in range(50):  # top up with single changes where a placement failed
+        if len(rm.changed_ids) >= n_changes:
+            break
+        if rng.random() < 0.5:
+            add(_object_spec(rng, rm.textures), {"query"}, APPEARED)
+        else:
+            add(_object_spec(rng, rm.textures), {"reference"}, DISAPPEARED)
     for _ in range(n_static):
         add(_object_spec(rng, rm.textures), {"reference", "query"})

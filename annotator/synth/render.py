@@ -51,12 +51,12 @@ class SceneGeometry:
         self.faces: list[Face] = [f for s in solids for f in s.faces]
         self.face_instance = np.array([s.instance for s in solids for _ in s.faces], np.int32)
         self.face_solid = np.array([i for i, s in enumerate(solids) for _ in s.faces], np.int32)
-        self.normals = np.stack([f.normal for f in self.faces])
+        self.normals = np.stack([f.normal for f in self.faces]) if self.faces else np.zeros((0, 3))
         self.offsets = np.array([f.normal @ f.vertices[0] for f in self.faces])
         self.closed = np.array([not s.inside_out for s in solids for _ in s.faces])
         self.texture = np.array([f.texture for f in self.faces], np.int64)
         self.texels_per_m = np.array([f.texels_per_m for f in self.faces], float)
-        self.tint = np.stack([f.tint for f in self.faces]).astype(np.float32)
+        self.tint = np.stack([f.tint for f in self.faces]).astype(np.float32) if self.faces else np.zeros((0, 3), np.float32)
         # inside tests in each face's (u, v) frame: a·p <= b for every edge
         self.edges = []
         for f in self.faces:
@@ -69,7 +69,7 @@ class SceneGeometry:
             b = np.sum(a * p, 1)
             self.edges.append((a, b + _EDGE_EPS))
         spheres = [s.bounding_sphere() for s in solids]
-        self.sphere_centre = np.stack([c for c, _ in spheres])
+        self.sphere_centre = np.stack([c for c, _ in spheres]) if spheres else np.zeros((0, 3))
         self.sphere_radius = np.array([r for _, r in spheres])
 
 

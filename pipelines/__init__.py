@@ -1,0 +1,1 @@
+"""End-to-end compositions of stages, one short script per job."""

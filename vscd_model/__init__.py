@@ -1,0 +1,1 @@
+"""VSCDNet: the paper's video scene change detection model (model, training, inference)."""
