@@ -1,0 +1,244 @@
+"""Promptable segmenters run by onnxruntime, behind one small interface.
+
+Two adapters cover the formats users bring (see ``../shared/notes/onnx_segmenters.md``):
+
+* ``Sam1Onnx``: the official segment-anything decoder export (SAM v1, MobileSAM, and the bundled
+  model) with a SAM-style encoder (padded 1024² input, or samexporter's ``--use-preprocess``).
+* ``Sam2Onnx``: SAM2 / SAM2.1 image mode as exported by samexporter (encoder + decoder).
+
+``load_segmenter`` picks the adapter from the graphs' tensor names and rejects graphs whose
+tensors are missing or wrong with a message listing what was expected and what was found.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from annotator.errors import InputError
+from annotator.segment.transforms import ResizeLongestSide, Stretch
+
+BUNDLED_DIR = Path(__file__).parent / "bundled"
+LOW_RES = 256
+
+
+@dataclass
+class Prompt:
+    """One prompt in original image pixels (x, y): clicks, a box, a previous low-res mask."""
+
+    points: np.ndarray | None = None  # (N, 2)
+    labels: np.ndarray | None = None  # (N,) 1 positive, 0 negative
+    box: np.ndarray | None = None  # (4,) x0, y0, x1, y1
+    mask_input: np.ndarray | None = None  # (256, 256) logits, e.g. a previous Prediction.low_res[k]
+
+    def sam_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Points and labels as SAM encodes them: clicks, then the box as labels 2 and 3."""
+        pts = np.zeros((0, 2), np.float32) if self.points is None else np.asarray(self.points, np.float32).reshape(-1, 2)
+        lab = np.zeros(0, np.float32) if self.labels is None else np.asarray(self.labels, np.float32).reshape(-1)
+        if len(pts) != len(lab):
+            raise ValueError(f"{len(pts)} points but {len(lab)} labels")
+        if self.box is not None:
+            b = np.asarray(self.box, np.float32).reshape(2, 2)
+            pts = np.concatenate([pts, b])
+            lab = np.concatenate([lab, [2.0, 3.0]]).astype(np.float32)
+        if len(pts) == 0 and self.mask_input is None:
+            raise ValueError("a prompt needs points, a box or a mask")
+        return pts, lab
+
+
+@dataclass
+class Prediction:
+    masks: np.ndarray  # (K, H, W) bool, at the image's size
+    scores: np.ndarray  # (K,) predicted IoU
+    low_res: np.ndarray  # (K, 256, 256) logits, to feed back as Prompt.mask_input
+
+    @property
+    def best(self) -> int:
+        return int(np.argmax(self.scores))
+
+
+@dataclass
+class Embedding:
+    """An image's cached encoder output."""
+
+    tensors: dict[str, np.ndarray]
+    original_size: tuple[int, int]  # (H, W)
+    extra: dict = field(default_factory=dict)
+
+
+def _session(path: Path):
+    import onnxruntime as ort
+
+    try:
+        return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types for a bad file
+        raise InputError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:200]})") from None
+
+
+def _signature(sess) -> tuple[dict[str, tuple], dict[str, tuple]]:
+    ins = {i.name: (i.type, tuple(i.shape)) for i in sess.get_inputs()}
+    outs = {o.name: (o.type, tuple(o.shape)) for o in sess.get_outputs()}
+    return ins, outs
+
+
+class OnnxSegmenter(ABC):
+    """Set an image once (``embed``), then decode many prompts against its embedding."""
+
+    name: str
+
+    @abstractmethod
+    def embed(self, image: np.ndarray) -> Embedding:
+        """RGB uint8 (H, W, 3) → the cached embedding."""
+
+    @abstractmethod
+    def decode(self, embedding: Embedding, prompts: list[Prompt], multimask: bool) -> list[Prediction]:
+        """One Prediction per prompt (K = 3 with ``multimask``, else 1)."""
+
+
+SAM1_DECODER_INPUTS = {"image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"}
+SAM1_DECODER_OUTPUTS = {"masks", "iou_predictions", "low_res_masks"}
+SAM2_DECODER_INPUTS = {"image_embed", "high_res_feats_0", "high_res_feats_1", "point_coords", "point_labels",
+                       "mask_input", "has_mask_input"}
+SAM2_DECODER_OUTPUTS = {"masks", "iou_predictions"}
+SAM2_ENCODER_OUTPUTS = {"high_res_feats_0", "high_res_feats_1", "image_embed"}
+
+
+class Sam1Onnx(OnnxSegmenter):
+    name = "sam1"
+
+    def __init__(self, encoder_path: Path, decoder_path: Path, encoder, decoder):
+        self.encoder, self.decoder = encoder, decoder
+        self.transform = ResizeLongestSide(1024)
+        ins, outs = _signature(encoder)
+        if "image_embeddings" not in outs:
+            raise InputError(f"{encoder_path}: a SAM v1 encoder must output 'image_embeddings' [1,256,64,64]; "
+                             f"found outputs {sorted(outs)}")
+        if len(ins) != 1:
+            raise InputError(f"{encoder_path}: a SAM v1 encoder takes one image input; found {sorted(ins)}")
+        (self.encoder_input, (dtype, shape)), = ins.items()
+        if dtype != "tensor(float)" or len(shape) not in (3, 4):
+            raise InputError(f"{encoder_path}: encoder input '{self.encoder_input}' must be float32 [1,3,1024,1024] "
+                             f"or [H,W,3] (--use-preprocess); found {dtype} {list(shape)}")
+        self.preprocess_in_graph = len(shape) == 3
+
+    def embed(self, image):
+        h, w = image.shape[:2]
+        x = self.transform.apply_image_unpadded(image) if self.preprocess_in_graph else self.transform.apply_image(image)
+        (emb,) = self.encoder.run(["image_embeddings"], {self.encoder_input: x})
+        return Embedding({"image_embeddings": emb.astype(np.float32)}, (h, w))
+
+    def decode(self, embedding, prompts, multimask):
+        out = []
+        for p in prompts:
+            pts, lab = p.sam_points()
+            if p.box is None:  # no box: SAM expects one padding point
+                pts = np.concatenate([pts, np.zeros((1, 2), np.float32)])
+                lab = np.concatenate([lab, [-1.0]]).astype(np.float32)
+            coords = self.transform.apply_coords(pts, embedding.original_size)
+            has_mask = p.mask_input is not None
+            feeds = {
+                "image_embeddings": embedding.tensors["image_embeddings"],
+                "point_coords": coords[None].astype(np.float32),
+                "point_labels": lab[None].astype(np.float32),
+                "mask_input": (np.asarray(p.mask_input, np.float32).reshape(1, 1, LOW_RES, LOW_RES) if has_mask
+                               else np.zeros((1, 1, LOW_RES, LOW_RES), np.float32)),
+                "has_mask_input": np.array([1.0 if has_mask else 0.0], np.float32),
+                "orig_im_size": np.array(embedding.original_size, np.float32),
+            }
+            masks, iou, low = self.decoder.run(["masks", "iou_predictions", "low_res_masks"], feeds)
+            k = masks.shape[1]
+            sel = slice(1, 4) if (multimask and k == 4) else slice(0, 1)
+            out.append(Prediction(masks[0, sel] > 0, iou[0, sel].astype(np.float32), low[0, sel].astype(np.float32)))
+        return out
+
+
+class Sam2Onnx(OnnxSegmenter):
+    name = "sam2"
+
+    def __init__(self, encoder_path: Path, decoder_path: Path, encoder, decoder):
+        self.encoder, self.decoder = encoder, decoder
+        self.transform = Stretch(1024)
+        ins, outs = _signature(encoder)
+        if "image" not in ins or not SAM2_ENCODER_OUTPUTS <= set(outs):
+            raise InputError(f"{encoder_path}: a SAM2 encoder takes 'image' [1,3,1024,1024] and outputs "
+                             f"{sorted(SAM2_ENCODER_OUTPUTS)}; found inputs {sorted(ins)}, outputs {sorted(outs)}")
+
+    def embed(self, image):
+        h, w = image.shape[:2]
+        names = sorted(SAM2_ENCODER_OUTPUTS)
+        arrays = self.encoder.run(names, {"image": self.transform.apply_image(image)})
+        return Embedding(dict(zip(names, arrays)), (h, w))
+
+    def decode(self, embedding, prompts, multimask):
+        encoded = [p.sam_points() for p in prompts]
+        n = max(1, max(len(pts) for pts, _ in encoded))
+        L = len(prompts)
+        coords = np.zeros((L, n, 2), np.float32)
+        labels = np.full((L, n), -1.0, np.float32)  # padding points, ignored by the graph
+        mask_input = np.zeros((L, 1, LOW_RES, LOW_RES), np.float32)
+        has_mask = np.zeros(L, np.float32)
+        for i, ((pts, lab), p) in enumerate(zip(encoded, prompts)):
+            coords[i, :len(pts)] = self.transform.apply_coords(pts, embedding.original_size)
+            labels[i, :len(lab)] = lab
+            if p.mask_input is not None:
+                mask_input[i, 0] = p.mask_input
+                has_mask[i] = 1.0
+        feeds = {"point_coords": coords, "point_labels": labels, "mask_input": mask_input, "has_mask_input": has_mask,
+                 **{k: np.repeat(v, L, 0) for k, v in embedding.tensors.items()}}
+        low, iou = self.decoder.run(["masks", "iou_predictions"], feeds)
+        out = []
+        for i in range(L):
+            sel = np.arange(low.shape[1]) if multimask else np.array([int(np.argmax(iou[i]))])
+            lr = low[i, sel].astype(np.float32)
+            masks = self.transform.postprocess_masks(lr, embedding.original_size) > 0
+            out.append(Prediction(masks, iou[i, sel].astype(np.float32), lr))
+        return out
+
+
+def _model_files(path: Path) -> tuple[Path, Path]:
+    """(encoder, decoder) from a folder holding both, or from either file of a named pair."""
+    if path.is_dir():
+        onnx = sorted(path.glob("*.onnx"))
+        enc = [p for p in onnx if "encoder" in p.name]
+        dec = [p for p in onnx if "decoder" in p.name]
+        if len(enc) != 1 or len(dec) != 1:
+            raise InputError(f"{path}: expected one *encoder*.onnx and one *decoder*.onnx; found "
+                             f"{[p.name for p in onnx] or 'no .onnx files'}")
+        return enc[0], dec[0]
+    if not path.is_file():
+        raise InputError(f"{path}: no such model file or folder")
+    for a, b in (("encoder", "decoder"), ("decoder", "encoder")):
+        if a in path.name:
+            other = path.with_name(path.name.replace(a, b))
+            if not other.is_file():
+                raise InputError(f"{path}: its {b} {other.name} is missing; put both graphs in one folder")
+            return (path, other) if a == "encoder" else (other, path)
+    raise InputError(f"{path}: cannot tell encoder from decoder; name the files *encoder*.onnx and *decoder*.onnx")
+
+
+def load_segmenter(model: str | Path = "bundled") -> OnnxSegmenter:
+    """Open an encoder/decoder pair; ``"bundled"`` is the model shipped with the package."""
+    path = BUNDLED_DIR if str(model) == "bundled" else Path(model)
+    enc_path, dec_path = _model_files(path)
+    encoder, decoder = _session(enc_path), _session(dec_path)
+    ins, outs = _signature(decoder)
+    found = f"found inputs {sorted(ins)}, outputs {sorted(outs)}"
+    if SAM1_DECODER_INPUTS <= set(ins) and SAM1_DECODER_OUTPUTS <= set(outs):
+        _check_dtypes(dec_path, ins, SAM1_DECODER_INPUTS)
+        return Sam1Onnx(enc_path, dec_path, encoder, decoder)
+    if SAM2_DECODER_INPUTS <= set(ins) and SAM2_DECODER_OUTPUTS <= set(outs):
+        _check_dtypes(dec_path, ins, SAM2_DECODER_INPUTS)
+        return Sam2Onnx(enc_path, dec_path, encoder, decoder)
+    raise InputError(
+        f"{dec_path}: not a SAM-family decoder. Expected SAM v1 inputs {sorted(SAM1_DECODER_INPUTS)} and outputs "
+        f"{sorted(SAM1_DECODER_OUTPUTS)}, or SAM2 inputs {sorted(SAM2_DECODER_INPUTS)} and outputs "
+        f"{sorted(SAM2_DECODER_OUTPUTS)}; {found}")
+
+
+def _check_dtypes(path: Path, ins: dict, names: set[str]) -> None:
+    wrong = {n: ins[n][0] for n in names if ins[n][0] != "tensor(float)"}
+    if wrong:
+        raise InputError(f"{path}: decoder inputs must be float32; found {wrong}")

@@ -1,0 +1,38 @@
+"""The predictor: set an image once (its embedding is cached), then predict many prompts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from annotator.segment.onnx_models import OnnxSegmenter, Prediction, Prompt, load_segmenter
+
+
+class Predictor:
+    def __init__(self, model: OnnxSegmenter | str = "bundled"):
+        self.model = load_segmenter(model) if isinstance(model, str) else model
+        self._embedding = None
+
+    def set_image(self, image: np.ndarray) -> None:
+        """RGB uint8 (H, W, 3)."""
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"expected an RGB uint8 image, got {image.dtype} {image.shape}")
+        self._embedding = self.model.embed(image)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self._require().original_size
+
+    def predict(self, point_coords=None, point_labels=None, box=None, mask_input=None,
+                multimask_output: bool = True) -> Prediction:
+        """Masks (K, H, W), predicted IoU (K,) and low-res logits (K, 256, 256) for one prompt;
+        coordinates in image pixels (x, y). K = 3 with ``multimask_output``, else 1."""
+        prompt = Prompt(point_coords, point_labels, box, mask_input)
+        return self.predict_batch([prompt], multimask_output)[0]
+
+    def predict_batch(self, prompts: list[Prompt], multimask_output: bool = True) -> list[Prediction]:
+        return self.model.decode(self._require(), prompts, multimask_output)
+
+    def _require(self):
+        if self._embedding is None:
+            raise RuntimeError("call set_image first")
+        return self._embedding
