@@ -95,6 +95,59 @@ def cmd_bench_synth(args) -> None:
     print(json.dumps(result))
 
 
+def cmd_train_segmenter(args) -> None:
+    from annotator.segment import train
+
+    info = train.main(train.confs[args.conf], args.out, args.cache, progress=not args.quiet)
+    print(f"trained in {info['train_seconds']:.0f} s (+{info['render_seconds']:.0f} s rendering); best validation "
+          f"IoU {info['best_val_iou_mask0']:.3f}; wrote {args.out}/encoder.onnx, decoder.onnx, model.json")
+
+
+def cmd_eval_segmenter(args) -> None:
+    from annotator.segment import evaluate
+
+    result = evaluate.evaluate_synthetic(args.model, args.seed, args.pairs, args.preset, progress=not args.quiet)
+    if args.real:
+        real = evaluate.evaluate_real(args.model, args.real / "objects.json", args.real_images, args.overlays)
+        result["real_box_iou_mean"] = real["box_iou_mean"]
+        result["real_objects"] = real["objects"]
+    if not args.json:
+        print(f"{result['objects']} objects in {result['frames']} frames ({args.preset}, seeds {args.seed}.."
+              f"{args.seed + args.pairs - 1}), model {result['model']} ({result['adapter']} adapter)")
+        print(f"  box IoU {result['box_iou']:.3f}   1 click {result['click1_iou']:.3f}   3 clicks {result['click3_iou']:.3f}")
+        print(f"  latency: {result['embed_ms']:.1f} ms per embedding, {result['prompt_ms']:.1f} ms per prompt")
+        for row in result.get("real_objects", []):
+            print(f"  real {row['object']}: box IoU {row['box_iou']:.3f}")
+    print(json.dumps(result))
+
+
+def cmd_eval_matching(args) -> None:
+    import tempfile
+
+    from annotator.matching import evaluate
+    from annotator.synth import generate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.work or Path(tmp)
+        if args.data:
+            pairs = sorted(p.parent for p in args.data.glob("*/meta.json"))
+            if not pairs:
+                raise InputError(f"{args.data}: no generated pairs (no */meta.json)")
+        else:
+            pairs = generate.main(generate.make_conf(args.preset), work / "pairs", pairs=args.pairs, seed=args.seed,
+                                  progress=not args.quiet)
+        result = evaluate.main(pairs, work / "matching", progress=not args.quiet)
+    result.update(preset=None if args.data else args.preset, seed=None if args.data else args.seed)
+    if not args.json:
+        for target, acc in result["match_accuracy"].items():
+            print(f"query -> {target}: match accuracy {acc:.3f} (flagged {result['flagged'][target]:.1%})")
+            for mode, kinds in result["warp_iou"][target].items():
+                cells = [f"{k} n={v['n']}" + (f" median {v['median']:.3f} p10 {v['p10']:.3f}" if v["n"] else "")
+                         for k, v in kinds.items()]
+                print(f"  {mode:18s} " + " | ".join(cells))
+    print(json.dumps(result))
+
+
 def _add_synth_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pairs", type=int, default=1, help="number of pairs (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed; pair i depends only on (seed, i)")
@@ -114,7 +167,7 @@ def _add_synth_options(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="annotate", description=(
         "Label video scene change detection data: generate synthetic pairs with exact ground truth, "
-        "ingest recordings."))
+        "ingest recordings, segment objects, train and measure the project's models."))
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -146,6 +199,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="frame rate of an image folder")
     p.set_defaults(func=cmd_ingest)
 
+    p = sub.add_parser("train", help="train the project's own models")
+    tsub = p.add_subparsers(dest="train", required=True, metavar="WHAT")
+    t = tsub.add_parser("segmenter", help="train the bundled promptable segmenter on generated frames")
+    t.add_argument("--out", type=Path, required=True, help="folder for encoder.onnx, decoder.onnx, model.json")
+    t.add_argument("--conf", choices=["bundled", "smoke"], default="bundled", help="training settings")
+    t.add_argument("--cache", type=Path, default=Path(".cache/segmenter"), help="rendered training frames")
+    t.set_defaults(func=cmd_train_segmenter)
+
+    p = sub.add_parser("eval", help="measure a component against exact ground truth")
+    esub = p.add_subparsers(dest="eval", required=True, metavar="WHAT")
+    e = esub.add_parser("segmenter", help="box / click IoU and latency on held-out generated frames")
+    e.add_argument("--pairs", type=int, default=6)
+    e.add_argument("--seed", type=int, default=0, help="first generator seed (must not be a training seed)")
+    e.add_argument("--preset", choices=["default", "hard"], default="default")
+    e.add_argument("--model", default="bundled", help="'bundled' or a SAM v1 / SAM2 ONNX export (folder or file)")
+    e.add_argument("--real", type=Path, help="folder with objects.json + masks, e.g. ../shared/data/real/obchange_masks")
+    e.add_argument("--real-images", type=Path, help="root of the real images (default: REAL/../obchange)")
+    e.add_argument("--overlays", type=Path, help="save real-image overlays here")
+    e.add_argument("--json", action="store_true", help="print only the JSON line")
+    e.set_defaults(func=cmd_eval_segmenter)
+    e = esub.add_parser("matching", help="frame matching accuracy and warp IoU on generated pairs")
+    e.add_argument("--pairs", type=int, default=3)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--preset", choices=["default", "hard"], default="default")
+    e.add_argument("--data", type=Path, help="evaluate these generated pairs instead of generating")
+    e.add_argument("--work", type=Path, help="keep generated pairs and caches here (reruns reuse them)")
+    e.add_argument("--json", action="store_true", help="print only the JSON line")
+    e.set_defaults(func=cmd_eval_matching)
+
     p = sub.add_parser("bench", help="benchmarks that print figures")
     bsub = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
     b = bsub.add_parser("synth", help="generation time per pair (run under 'taskset -c 0' for one core)")
@@ -156,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "real", None) and not args.real_images:
+        args.real_images = args.real.parent / "obchange"
     try:
         args.func(args)
     except InputError as e:

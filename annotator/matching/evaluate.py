@@ -1,0 +1,94 @@
+"""``annotate eval matching``: frame matching and warps against a generated pair's exact truth.
+
+* match_accuracy: share of query frames whose match lies in the ground truth's best-overlap
+  neighbourhood (``groundtruth``), for the auxiliary and the reference recording;
+* warp_iou: changed-object masks of the matched target frame (exact, from its instance map)
+  warped into the query frame, IoU against the query's exact mask of that object in the
+  all-objects state; median and 10th percentile per mode, split planar (flat items) /
+  non-planar (boxes, prisms)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from annotator.matching import groundtruth, pipeline
+from annotator.metrics import iou
+from annotator.warps import homography as hg
+
+MIN_PIXELS = 100
+
+
+def _instance(pair: Path, rec: str, i: int) -> np.ndarray:
+    return cv2.imread(str(pair / "gt" / "instance" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+
+
+def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
+    meta = json.loads((pair / "meta.json").read_text())
+    recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
+    conf = pipeline.confs["default"]
+    if meta["size"][0] > conf["ingest"]["max_side"]:
+        raise ValueError("evaluation needs working frames at the generated resolution")
+    m = pipeline.main(conf, recs, work, progress=progress)
+    shape = {o["id"]: o["shape"] for o in meta["objects"]}
+    # objects each target holds: the auxiliary all changed ones, the reference the disappeared ones
+    warpable = {"auxiliary": [o["id"] for o in meta["objects"] if o["change"]],
+                "reference": [o["id"] for o in meta["objects"] if o["change"] == "disappeared"]}
+    size = m.frames["query"].size
+    out = {"match": {}, "warp": {}}
+    for target, matches in m.matches.items():
+        nbh = groundtruth.neighbourhoods(groundtruth.overlap_matrix(pair, "query", target))
+        out["match"][target] = {"correct": [fm.target in n for fm, n in zip(matches, nbh)],
+                                "flagged": [fm.flagged for fm in matches]}
+        ious = {"homography-global": {"planar": [], "non_planar": []}, "homography-local": {"planar": [], "non_planar": []}}
+        for fm in matches:
+            if fm.flagged:
+                continue
+            gt_q = _instance(pair, "query_auxiliary_state", fm.query)
+            inst_t = {j: _instance(pair, target, j) for j in fm.neighbourhood}
+            for oid in warpable[target]:
+                q_mask = gt_q == oid
+                if q_mask.sum() < MIN_PIXELS:
+                    continue
+                src = next((j for j in fm.neighbourhood if (inst_t[j] == oid).sum() >= MIN_PIXELS), None)
+                if src is None:
+                    continue
+                t_mask = inst_t[src] == oid
+                vm = m.verifiers[target](fm.query, src)
+                pairs_ = vm.matches[:, ::-1]  # (target keypoint, query keypoint)
+                kt, kq = m.features[target].keypoints(src), m.features["query"].keypoints(fm.query)
+                kind = "planar" if shape[oid] == "flat" else "non_planar"
+                for w in (hg.global_warp(kt, kq, pairs_, size), hg.local_warp(kt, kq, pairs_, t_mask, size)):
+                    ious[w.mode][kind].append(iou(w.warp_mask(t_mask, size), q_mask) if w.reliable else 0.0)
+        out["warp"][target] = ious
+    return out
+
+
+def _stats(values: list[float]) -> dict:
+    if not values:
+        return {"n": 0}
+    v = np.array(values)
+    return {"n": len(v), "median": round(float(np.median(v)), 4), "p10": round(float(np.percentile(v, 10)), 4)}
+
+
+def summarise(results: list[dict]) -> dict:
+    summary = {"match_accuracy": {}, "flagged": {}, "warp_iou": {}}
+    for target in results[0]["match"]:
+        correct = sum((r["match"][target]["correct"] for r in results), [])
+        flagged = sum((r["match"][target]["flagged"] for r in results), [])
+        summary["match_accuracy"][target] = round(float(np.mean(correct)), 4)
+        summary["flagged"][target] = round(float(np.mean(flagged)), 4)
+        summary["warp_iou"][target] = {
+            mode: {kind: _stats(sum((r["warp"][target][mode][kind] for r in results), []))
+                   for kind in ("planar", "non_planar")}
+            for mode in results[0]["warp"][target]}
+    return summary
+
+
+def main(pairs: list[Path], work: Path, progress: bool = True) -> dict:
+    results = [evaluate_pair(p, work / p.name) for p in tqdm(pairs, desc="evaluate matching", disable=not progress)]
+    return {"pairs": len(pairs), **summarise(results)}

@@ -1,0 +1,42 @@
+"""A small CNN image encoder that honours SAM v1's embedding contract: (B, 3, S, S) normalised
+→ (B, 256, S/16, S/16). 128 channels carry stride-16 context; the other 128 carry stride-4
+detail features folded in space-to-depth (8 channels × 4 × 4), which the mask decoder unfolds
+to draw sharp boundaries through the standard single-tensor interface."""
+
+import torch
+from torch import nn
+
+SEMANTIC_CHANNELS = 128
+DETAIL_CHANNELS = 8  # × 16 after space-to-depth = 128
+
+
+def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    pad = dilation * (k // 2) if k % 2 else 0  # even kernels are patchifying (k == stride)
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, padding=pad, dilation=dilation, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class Residual(nn.Module):
+    def __init__(self, channels: int, dilation: int = 1):
+        super().__init__()
+        self.body = nn.Sequential(conv_bn(channels, channels, dilation=dilation),
+                                  nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=False),
+                                  nn.BatchNorm2d(channels))
+
+    def forward(self, x):
+        return torch.relu(x + self.body(x))
+
+
+class ImageEncoder(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.stem = nn.Sequential(conv_bn(3, 16, k=4, stride=4), conv_bn(16, 16))  # stride 4
+        self.detail = nn.Conv2d(16, DETAIL_CHANNELS, 3, padding=1)
+        self.down = nn.Sequential(conv_bn(16, 32, stride=2), Residual(32),  # stride 8
+                                  conv_bn(32, 64, stride=2), Residual(64), Residual(64, 2), Residual(64, 4))  # 16
+        self.head = nn.Conv2d(64, SEMANTIC_CHANNELS, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        s4 = self.stem(x)
+        detail = nn.functional.pixel_unshuffle(self.detail(s4), 4)
+        return torch.cat([self.head(self.down(s4)), detail], 1)

@@ -1,0 +1,139 @@
+"""Train the bundled segmenter on generated frames (``annotate train segmenter``).
+
+    annotate train segmenter --out annotator/segment/bundled
+
+renders training frames from pairs TRAIN_SEEDS + i (default and hard presets) and validation
+frames from VAL_SEEDS + i, trains with AdamW and a cosine schedule, keeps the checkpoint with
+the best validation IoU, and exports encoder.onnx / decoder.onnx plus model.json.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from annotator.io.atomic import write_json
+from annotator.segment import data
+from annotator.segment.export import export
+from annotator.segment.modeling.segmenter import PromptableSegmenter
+
+confs = {
+    "bundled": {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
+                "iters": 1200, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
+                "val_every": 200, "seed": 0, "threads": 2},
+    "smoke": {"train_pairs": 2, "hard_pairs": 0, "val_pairs": 1, "frames_per_recording": 3,
+              "iters": 4, "batch": 2, "prompts": 2, "crop": 256, "lr": 1e-3, "weight_decay": 1e-4,
+              "val_every": 2, "seed": 0, "threads": 2},
+}
+
+
+def _frames(cache: Path, name: str, seed: int, pairs: int, preset: str, per_rec: int, progress: bool):
+    path = cache / f"{name}_{preset}_{seed}_{pairs}_{per_rec}.npz"
+    if path.is_file():
+        return data.load_frames(path)
+    frames = data.render_frames(seed, pairs, preset, per_rec, progress) if pairs else []
+    if frames:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        data.save_frames(frames, tmp)
+        tmp.rename(path)
+    return frames
+
+
+def _batch(sampler: data.CropSampler, n: int):
+    parts = [sampler.sample() for _ in range(n)]
+    n_pts = max(p[1].shape[1] for p in parts)
+
+    def pad(a, fill):  # (P, N, ...) → (P, n_pts, ...)
+        out = np.full((a.shape[0], n_pts, *a.shape[2:]), fill, np.float32)
+        out[:, : a.shape[1]] = a
+        return out
+
+    image = torch.from_numpy(np.stack([p[0] for p in parts]))
+    points = torch.from_numpy(np.concatenate([pad(p[1], 0.0) for p in parts]))
+    labels = torch.from_numpy(np.concatenate([pad(p[2], -1.0) for p in parts]))
+    mask_input = torch.from_numpy(np.concatenate([p[3] for p in parts]))
+    has_mask = torch.from_numpy(np.concatenate([p[4] for p in parts]))
+    gt = torch.from_numpy(np.concatenate([p[5] for p in parts])).float()
+    return image, points, labels, mask_input, has_mask, gt
+
+
+def _forward(model, batch, prompts: int):
+    image, points, labels, mask_input, has_mask, gt = batch
+    emb = model.image_encoder(image).repeat_interleave(prompts, 0)
+    low, iou = model.decode(emb, points, labels, mask_input, has_mask)
+    half = (gt.shape[-2] // 2, gt.shape[-1] // 2)  # the loss at half the crop resolution: 4x cheaper
+    logits = F.interpolate(low, size=half, mode="bilinear", align_corners=False)
+    target = F.interpolate(gt[:, None], size=half, mode="area")[:, 0]
+    return logits, iou, target
+
+
+def _losses(logits, iou_pred, gt):
+    target = gt[:, None].expand_as(logits)
+    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((2, 3))
+    prob = torch.sigmoid(logits)
+    dice = 1 - (2 * (prob * target).sum((2, 3)) + 1) / (prob.sum((2, 3)) + target.sum((2, 3)) + 1)
+    per_mask = bce + dice  # (B, 4)
+    with torch.no_grad():
+        hard = logits > 0
+        inter = (hard & (target > 0.5)).sum((2, 3)).float()  # IoU against the area-averaged target
+        union = (hard | (target > 0.5)).sum((2, 3)).float().clamp(min=1)
+        actual = inter / union
+    loss = per_mask[:, 0] + per_mask[:, 1:].min(1).values
+    return loss.mean() + F.mse_loss(iou_pred, actual), actual
+
+
+def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
+    torch.manual_seed(conf["seed"])
+    torch.set_num_threads(conf["threads"])
+    t0 = time.perf_counter()
+    per = conf["frames_per_recording"]
+    train = _frames(cache, "train", data.TRAIN_SEEDS, conf["train_pairs"], "default", per, progress)
+    train += _frames(cache, "train", data.TRAIN_SEEDS + 500_000, conf["hard_pairs"], "hard", max(2, per // 2), progress)
+    val = _frames(cache, "val", data.VAL_SEEDS, conf["val_pairs"], "default", per, progress)
+    render_s = time.perf_counter() - t0
+    sampler = data.CropSampler(train, conf["crop"], conf["prompts"], seed=conf["seed"])
+    val_batches = [_batch(data.CropSampler(val, conf["crop"], conf["prompts"], seed=123), conf["batch"])
+                   for _ in range(6)]
+    model = PromptableSegmenter()
+    opt = torch.optim.AdamW(model.parameters(), lr=conf["lr"], weight_decay=conf["weight_decay"])
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf["lr"], total_steps=conf["iters"], pct_start=0.05)
+    best, best_state, history = -1.0, None, []
+    bar = tqdm(range(1, conf["iters"] + 1), desc="train segmenter", disable=not progress)
+    for it in bar:
+        model.train()
+        logits, iou, gt = _forward(model, _batch(sampler, conf["batch"]), conf["prompts"])
+        loss, _ = _losses(logits, iou, gt)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        bar.set_postfix(loss=f"{loss.item():.3f}")
+        if it % conf["val_every"] == 0 or it == conf["iters"]:
+            model.eval()
+            with torch.no_grad():
+                ious = [_losses(*_forward(model, b, conf["prompts"]))[1][:, 0].mean().item() for b in val_batches]
+            val_iou = float(np.mean(ious))
+            history.append({"iter": it, "train_loss": round(loss.item(), 4), "val_iou_mask0": round(val_iou, 4)})
+            if val_iou > best:
+                best, best_state = val_iou, {k: v.clone() for k, v in model.state_dict().items()}
+    model.load_state_dict(best_state)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), out_dir / "segmenter.pt")
+    export(model, out_dir)
+    info = {"conf": conf, "train_seeds": [data.TRAIN_SEEDS, data.TRAIN_SEEDS + conf["train_pairs"]],
+            "train_seeds_hard": [data.TRAIN_SEEDS + 500_000, data.TRAIN_SEEDS + 500_000 + conf["hard_pairs"]],
+            "val_seeds": [data.VAL_SEEDS, data.VAL_SEEDS + conf["val_pairs"]],
+            "train_frames": len(train), "val_frames": len(val), "render_seconds": round(render_s, 1),
+            "train_seconds": round(time.perf_counter() - t0 - render_s, 1), "best_val_iou_mask0": round(best, 4),
+            "history": history, "parameters": sum(p.numel() for p in model.parameters()),
+            "torch": torch.__version__}
+    write_json(out_dir / "model.json", info)
+    return info
