@@ -70,7 +70,8 @@ def _degeneracy(H: np.ndarray, region: tuple[float, float, float, float], image_
     if np.any(denom * np.sign(H[2, 2]) <= 0):
         return "region crosses the horizon line"
     w = warp_points(H, corners)
-    cross = [np.cross(w[(i + 1) % 4] - w[i], w[(i + 2) % 4] - w[(i + 1) % 4]) for i in range(4)]
+    e = np.roll(w, -1, 0) - w  # edge vectors
+    cross = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
     if not (all(c > 0 for c in cross) or all(c < 0 for c in cross)):
         return "warped region is not convex"
     return ""

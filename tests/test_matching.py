@@ -1,0 +1,84 @@
+"""Frame matching and homography warps."""
+
+import numpy as np
+import pytest
+
+from annotator.matching import align, groundtruth, pipeline
+from annotator.warps import homography as hg
+
+
+def test_homography_is_recovered_from_noisy_matches_with_outliers():
+    rng = np.random.default_rng(0)
+    H = np.array([[1.05, 0.04, 12.0], [-0.03, 0.97, -7.0], [1e-4, -5e-5, 1.0]])
+    src = rng.uniform(0, [320, 240], (200, 2))
+    dst = hg.warp_points(H, src) + rng.normal(0, 0.3, (200, 2))
+    dst[:60] = rng.uniform(0, [320, 240], (60, 2))  # 30 % outliers
+    w = hg.estimate(src, dst, hg.confs["global"], (320, 240))
+    assert w.reliable and 130 <= w.inliers <= 145
+    grid = np.stack(np.meshgrid(np.arange(0, 320, 40), np.arange(0, 240, 40)), -1).reshape(-1, 2)
+    assert np.abs(w.warp_points(grid) - hg.warp_points(H, grid)).max() < 1.0
+
+
+def test_warp_mask_and_points_agree():
+    H = np.array([[1.0, 0, 20.5], [0, 1.0, -10.0], [0, 0, 1.0]])
+    mask = np.zeros((120, 160), bool)
+    mask[30:60, 40:90] = True
+    out = hg.warp_mask(H, mask, (160, 120))
+    ys, xs = np.nonzero(out)
+    c = hg.warp_points(H, [[np.mean(np.nonzero(mask)[1]), np.mean(np.nonzero(mask)[0])]])[0]
+    assert abs(xs.mean() - c[0]) < 0.6 and abs(ys.mean() - c[1]) < 0.6
+    assert out.sum() == mask.sum()
+
+
+@pytest.mark.parametrize("H,why", [
+    (np.diag([-1.0, 1.0, 1.0]) @ np.array([[1, 0, -300.0], [0, 1, 0], [0, 0, 1]]), "orientation-reversing"),
+    (np.diag([0.05, 0.05, 1.0]), "extreme scale"),
+    (np.array([[1.0, 0, 0], [0, 1.0, 0], [-0.01, 0, 1.0]]), "horizon"),
+])
+def test_degenerate_homographies_are_rejected_with_a_reason(H, why):
+    rng = np.random.default_rng(1)
+    src = rng.uniform(0, [320, 240], (100, 2))
+    assert why in hg._degeneracy(H, (0, 0, 319, 239), (320, 240))
+    with np.errstate(all="ignore"):
+        dst = hg.warp_points(H, src)
+    ok = np.isfinite(dst).all(1)
+    w = hg.estimate(src[ok], dst[ok], hg.confs["global"], (320, 240))
+    assert not w.reliable and w.reason
+
+
+def test_too_few_or_clustered_matches_are_unreliable():
+    rng = np.random.default_rng(2)
+    src = rng.uniform(100, 104, (40, 2))  # all inliers in a 4 px patch
+    w = hg.estimate(src, src + 5, hg.confs["global"], (320, 240))
+    assert not w.reliable and "spread" in w.reason
+    w = hg.estimate(src[:5], src[:5] + 5, hg.confs["global"], (320, 240))
+    assert not w.reliable and "too few" in w.reason
+
+
+def test_viterbi_prefers_a_consistent_path_over_a_lone_outlier():
+    cands = [np.array([0, 40]), np.array([1, 41]), np.array([2, 70]), np.array([3, 43])]
+    scores = [np.array([80, 10]), np.array([80, 10]), np.array([60, 75]), np.array([80, 10])]
+    path = align.viterbi(cands, scores, align.confs["viterbi"], step=1.0)
+    assert [int(c[k]) for c, k in zip(cands, path)] == [0, 1, 2, 3]
+
+
+def test_frame_matching_on_a_generated_pair(clean_pair, tmp_path):
+    """Query frames are matched within the ground truth's best-overlap neighbourhood of the
+    auxiliary recording (a path like the query's)."""
+    meta = __import__("json").loads((clean_pair / "meta.json").read_text())
+    recs = {r: clean_pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
+    m = pipeline.main(pipeline.confs["default"], recs, tmp_path, progress=False)
+    nbh = groundtruth.neighbourhoods(groundtruth.overlap_matrix(clean_pair, "query", "auxiliary"))
+    correct = [fm.target in n for fm, n in zip(m.matches["auxiliary"], nbh)]
+    assert np.mean(correct) >= 0.95
+    # cost grows linearly: a bounded number of verifications per query frame
+    assert len(m.verifiers["auxiliary"].cache) <= 12 * len(m.frames["query"])
+    # a rerun reuses the feature cache
+    again = pipeline.main(pipeline.confs["default"], recs, tmp_path, progress=False)
+    assert np.array_equal(np.asarray(again.features["query"].keypoints_all), np.asarray(m.features["query"].keypoints_all))
+
+
+def test_overlap_ground_truth_is_highest_for_the_same_pose(clean_pair):
+    ov = groundtruth.overlap_matrix(clean_pair, "query", "query")
+    assert np.allclose(np.diag(ov), ov.max(1))
+    assert np.diag(ov).min() > 0.95
