@@ -16,9 +16,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.geometry import PinholeCamera
 from annotator.matching import groundtruth, pipeline
 from annotator.metrics import iou
-from annotator.warps import homography as hg
+from annotator.warps import auto, colmap
+
+MODES = ("homography-global", "homography-local", "colmap-plane", "colmap-hull", "auto")
 
 MIN_PIXELS = 100
 
@@ -39,17 +42,22 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
     warpable = {"auxiliary": [o["id"] for o in meta["objects"] if o["change"]],
                 "reference": [o["id"] for o in meta["objects"] if o["change"] == "disappeared"]}
     size = m.frames["query"].size
-    out = {"match": {}, "warp": {}}
+    model = colmap.reconstruct(colmap.confs["default"], m, work, PinholeCamera.from_dict(meta["camera"]))
+    out = {"match": {}, "warp": {}, "colmap": {"ok": model.ok, "reason": model.reason,
+                                             "registered": {r: len(model.poses.get(r, {})) for r in recs}}}
     for target, matches in m.matches.items():
         nbh = groundtruth.neighbourhoods(groundtruth.overlap_matrix(pair, "query", target))
         out["match"][target] = {"correct": [fm.target in n for fm, n in zip(matches, nbh)],
                                 "flagged": [fm.flagged for fm in matches]}
-        ious = {"homography-global": {"planar": [], "non_planar": []}, "homography-local": {"planar": [], "non_planar": []}}
+        inst = {r: [_instance(pair, r, j) for j in range(len(m.frames[r]))] for r in ("auxiliary", "reference")}
+        inst_t = inst[target]
+        kps_t = m.features[target]
+        ious = {mode: {"planar": [], "non_planar": []} for mode in MODES}
+        views_of: dict[int, list] = {}
         for fm in matches:
             if fm.flagged:
                 continue
             gt_q = _instance(pair, "query_auxiliary_state", fm.query)
-            inst_t = {j: _instance(pair, target, j) for j in fm.neighbourhood}
             for oid in warpable[target]:
                 q_mask = gt_q == oid
                 if q_mask.sum() < MIN_PIXELS:
@@ -57,13 +65,17 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
                 src = next((j for j in fm.neighbourhood if (inst_t[j] == oid).sum() >= MIN_PIXELS), None)
                 if src is None:
                     continue
-                t_mask = inst_t[src] == oid
+                if oid not in views_of:  # hull views: its masks in the recordings (not the query) that hold it
+                    views_of[oid] = [(r, j, m.features[r].keypoints(j), maps[j] == oid) for r, maps in inst.items()
+                                     for j in range(len(maps))
+                                     if model.registered(r, j) and (maps[j] == oid).sum() >= MIN_PIXELS]
+                views = views_of[oid]
                 vm = m.verifiers[target](fm.query, src)
-                pairs_ = vm.matches[:, ::-1]  # (target keypoint, query keypoint)
-                kt, kq = m.features[target].keypoints(src), m.features["query"].keypoints(fm.query)
+                warps = auto.object_warps(colmap.confs["default"], kps_t.keypoints(src), m.features["query"].keypoints(fm.query),
+                                          vm.matches[:, ::-1], src, inst_t[src] == oid, fm.query, size, model, target, views)
                 kind = "planar" if shape[oid] == "flat" else "non_planar"
-                for w in (hg.global_warp(kt, kq, pairs_, size), hg.local_warp(kt, kq, pairs_, t_mask, size)):
-                    ious[w.mode][kind].append(iou(w.warp_mask(t_mask, size), q_mask) if w.reliable else 0.0)
+                for mode, w in warps.items():
+                    ious[mode][kind].append(iou(w.mask, q_mask) if w.mask is not None else 0.0)
         out["warp"][target] = ious
     return out
 
@@ -76,7 +88,8 @@ def _stats(values: list[float]) -> dict:
 
 
 def summarise(results: list[dict]) -> dict:
-    summary = {"match_accuracy": {}, "flagged": {}, "warp_iou": {}}
+    summary = {"match_accuracy": {}, "flagged": {}, "warp_iou": {},
+               "colmap": [r["colmap"] for r in results]}
     for target in results[0]["match"]:
         correct = sum((r["match"][target]["correct"] for r in results), [])
         flagged = sum((r["match"][target]["flagged"] for r in results), [])

@@ -1,0 +1,90 @@
+"""Every warp of one object from a target frame into a query frame, and ``auto``: per object and
+frame the most reliable available mode, with the reason.
+
+Rule: a non-planar object (plane-fit residual above 8 % of its extent) whose target and query
+cameras see it from directions more than 15° apart → ``colmap-hull`` (a plane-induced warp of a
+box is wrong there); otherwise the plane through its points → ``colmap-plane``; without 3-D,
+the local homography when reliable, else the global one; else nothing (flagged)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from annotator.geometry import camera_centre
+from annotator.warps import colmap
+from annotator.warps.colmap import Model3D
+from annotator.warps.homography import Warp, global_warp, local_warp
+
+PLANAR_RESIDUAL = 0.08
+HULL_MIN_ANGLE_DEG = 15.0
+
+
+@dataclass
+class ObjectWarp:
+    mode: str
+    mask: np.ndarray | None  # the object's mask in the query frame
+    reliable: bool
+    reason: str
+
+
+def planarity(model: Model3D, ids: np.ndarray) -> float | None:
+    """RMS distance of the object's 3-D points to their best plane over their extent."""
+    if len(ids) < 6:
+        return None
+    pts = model.points[np.unique(ids)]
+    c = pts.mean(0)
+    s = np.linalg.svd(pts - c, compute_uv=False)
+    extent = float(np.sqrt(max(s[0] ** 2 / len(pts), 1e-12)))
+    return float(s[2] / np.sqrt(len(pts))) / extent
+
+
+def _from_warp(w: Warp, t_mask: np.ndarray, size) -> ObjectWarp:
+    return ObjectWarp(w.mode, w.warp_mask(t_mask, size) if w.H is not None and w.reliable else None, w.reliable, w.reason)
+
+
+def object_warps(conf: dict, target_kp, query_kp, matches: np.ndarray, t_frame: int, t_mask: np.ndarray,
+                 q_frame: int, size, model: Model3D | None, target: str,
+                 views: list[tuple[str, int, np.ndarray, np.ndarray]]) -> dict[str, ObjectWarp]:
+    """``matches``: (target keypoint, query keypoint) index pairs of the two frames; ``views``:
+    [(recording, frame, keypoints, mask)] of the object in other frames, for the hull."""
+    out = {"homography-global": _from_warp(global_warp(target_kp, query_kp, matches, size), t_mask, size),
+           "homography-local": _from_warp(local_warp(target_kp, query_kp, matches, t_mask, size), t_mask, size)}
+    if model is not None:
+        out["colmap-plane"] = _from_warp(colmap.plane_warp(conf, model, target, t_frame, target_kp, t_mask, q_frame),
+                                         t_mask, size)
+        mask, why = colmap.hull_mask(conf, model, views, q_frame)
+        out["colmap-hull"] = ObjectWarp("colmap-hull", mask, mask is not None, why)
+        ids = model.object_points(target, t_frame, target_kp, t_mask) if model.ok else np.zeros(0, int)
+        flat = planarity(model, ids)
+        angle = viewing_angle(model, ids, target, t_frame, q_frame)
+    else:
+        flat = angle = None
+    out["auto"] = choose(out, flat, angle)
+    return out
+
+
+def viewing_angle(model: Model3D, ids: np.ndarray, target: str, t_frame: int, q_frame: int) -> float | None:
+    """Degrees between the directions from the object to the target and the query camera."""
+    if len(ids) == 0 or not (model.registered(target, t_frame) and model.registered("query", q_frame)):
+        return None
+    c = model.points[np.unique(ids)].mean(0)
+    rays = [camera_centre(model.poses[target][t_frame]) - c, camera_centre(model.poses["query"][q_frame]) - c]
+    cos = rays[0] @ rays[1] / (np.linalg.norm(rays[0]) * np.linalg.norm(rays[1]))
+    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+
+
+def choose(cands: dict[str, ObjectWarp], flatness: float | None, angle: float | None) -> ObjectWarp:
+    order = ["homography-local", "homography-global"]
+    if flatness is not None and angle is not None:
+        why = f"plane residual {flatness:.0%} of the extent, views {angle:.0f}° apart"
+        wide = flatness > PLANAR_RESIDUAL and angle > HULL_MIN_ANGLE_DEG
+        order = (["colmap-hull", "colmap-plane"] if wide else ["colmap-plane", "colmap-hull"]) + order
+    else:
+        why = "no 3-D points on the object"
+    for mode in order:
+        c = cands.get(mode)
+        if c is not None and c.reliable and c.mask is not None:
+            return ObjectWarp("auto", c.mask, True, f"{mode}: {why}; {c.reason}")
+    return ObjectWarp("auto", None, False, "no reliable warp: " + "; ".join(f"{k}: {v.reason}" for k, v in cands.items()))

@@ -1,0 +1,325 @@
+"""COLMAP-based warps (pycolmap): map an object from target frames into a query frame through 3-D.
+
+Reconstruction: keyframes of every recording go into one model, built from the project's own
+feature cache (keypoints written to a COLMAP database, matches from our matcher) on an explicit
+pair list — a temporal window within each recording plus retrieval top-k across recordings,
+never exhaustive. The other frames are registered by absolute pose against the keyframes'
+3-D points. Intrinsics come from the user when given (fixed in bundle adjustment), else COLMAP
+estimates them.
+
+Object warps:
+* ``colmap-plane``: the homography induced by the plane fitted to the object's triangulated
+  points (right for flat objects, a first-order answer for others);
+* ``colmap-hull``: a visual hull carved on a voxel grid bounded by the object's triangulated
+  points, from its masks in several registered target frames, projected into the query camera
+  (right for box-like objects seen from distant views, where any single 2-D warp is wrong).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from annotator.geometry import PinholeCamera, project
+from annotator.io.atomic import write_json
+from annotator.matching import match, retrieval
+from annotator.matching.pipeline import MatchedRecordings
+from annotator.warps.homography import Warp
+
+confs = {"default": {"keyframes": 40, "temporal_window": 3, "cross_top_k": 5, "min_pose_inliers": 15,
+                     "min_registered": 0.3, "plane_min_points": 6, "support_px": 12, "hull_grid": 40,
+                     "hull_frames": 8, "hull_margin": 0.5}}
+
+
+@dataclass
+class Model3D:
+    """The reconstruction in OpenCV conventions: poses per recording and working frame."""
+
+    ok: bool
+    reason: str
+    camera: PinholeCamera | None = None
+    poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)  # rec -> frame -> cam_from_world
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    observations: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    # (rec, frame) -> (keypoint indices, point indices) of its 2-D/3-D correspondences
+
+    def registered(self, rec: str, frame: int) -> bool:
+        return frame in self.poses.get(rec, {})
+
+    def object_points(self, rec: str, frame: int, keypoints: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Indices of 3-D points seen in ``frame`` through keypoints inside ``mask``."""
+        kp_idx, pt_idx = self.observations.get((rec, frame), (np.zeros(0, int), np.zeros(0, int)))
+        if len(kp_idx) == 0:
+            return np.zeros(0, int)
+        xy = np.round(keypoints[kp_idx]).astype(int)
+        h, w = mask.shape
+        ok = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+        inside = np.zeros(len(xy), bool)
+        inside[ok] = mask[xy[ok, 1], xy[ok, 0]]
+        return pt_idx[inside]
+
+
+def _keyframes(n: int, count: int) -> list[int]:
+    return sorted(set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()))
+
+
+def reconstruct(conf: dict, m: MatchedRecordings, out: Path, intrinsics: PinholeCamera | None = None) -> Model3D:
+    """Build (or load from ``out/colmap``) the joint model of all recordings in ``m``; when too
+    few keyframes register, retry once with 1.5x the keyframes and a wider temporal window."""
+    work = Path(out) / "colmap"
+    if (work / "model.npz").is_file():
+        return _load(work)
+    model = _reconstruct(conf, m, work, intrinsics)
+    if not model.ok:
+        denser = dict(conf, keyframes=int(1.5 * conf["keyframes"]), temporal_window=conf["temporal_window"] + 2)
+        retry = _reconstruct(denser, m, work, intrinsics)
+        model = retry if retry.ok else Model3D(False, f"{model.reason}; retry with denser keyframes: {retry.reason}")
+    return _save(work, model)
+
+
+def _reconstruct(conf: dict, m: MatchedRecordings, work: Path, intrinsics: PinholeCamera | None) -> Model3D:
+    import pycolmap
+
+    shutil.rmtree(work, ignore_errors=True)
+    (work / "images").mkdir(parents=True)
+    names: dict[str, tuple[str, int]] = {}
+    for rec, fs in m.frames.items():
+        (work / "images" / rec).mkdir()
+        for i in _keyframes(len(fs), conf["keyframes"]):
+            name = f"{rec}/{i:06d}.png"
+            os.symlink(fs.path(i).resolve(), work / "images" / name)
+            names[name] = (rec, i)
+    db_path = work / "database.db"
+    pycolmap.Database.open(db_path).close()
+    reader = pycolmap.ImageReaderOptions()
+    if intrinsics is not None:  # COLMAP's principal point is +0.5 from OpenCV's
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = f"{intrinsics.fx},{intrinsics.fy},{intrinsics.cx + 0.5},{intrinsics.cy + 0.5}"
+    else:
+        reader.camera_model = "SIMPLE_RADIAL"
+    pycolmap.import_images(db_path, work / "images", pycolmap.CameraMode.SINGLE, list(names), reader)
+    db = pycolmap.Database.open(db_path)
+    ids = {im.name: im.image_id for im in db.read_all_images()}
+    for name, iid in ids.items():
+        rec, i = names[name]
+        db.write_keypoints(iid, (m.features[rec].keypoints(i) + 0.5).astype(np.float32))
+    pairs = _pair_list(conf, m, names)
+    for a, b in pairs:
+        (ra, ia), (rb, ib) = names[a], names[b]
+        mm = match.match_descriptors(match.confs["mnn-ratio"], m.features[ra].descriptors(ia), m.features[rb].descriptors(ib))
+        db.write_matches(ids[a], ids[b], mm.astype(np.uint32))
+    db.close()
+    (work / "pairs.txt").write_text("\n".join(f"{a} {b}" for a, b in pairs))
+    pycolmap.verify_matches(db_path, work / "pairs.txt")
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = 2
+    opts.random_seed = 0
+    opts.mapper.abs_pose_min_num_inliers = conf["min_pose_inliers"]
+    opts.min_num_matches = conf["min_pose_inliers"]
+    if intrinsics is not None:
+        opts.ba_refine_focal_length = opts.ba_refine_principal_point = opts.ba_refine_extra_params = False
+    models = pycolmap.incremental_mapping(db_path, work / "images", work / "sparse", options=opts)
+    if not models:
+        return Model3D(False, "COLMAP found no initial pair (too few verified matches)")
+    rec_model = max(models.values(), key=lambda r: r.num_reg_images())
+    share = rec_model.num_reg_images() / len(names)
+    if share < conf["min_registered"]:
+        return Model3D(False, f"only {share:.0%} of the keyframes registered")
+    model = _convert(rec_model, names, m)
+    _register_remaining(conf, rec_model, model, m)
+    return model
+
+
+def _pair_list(conf: dict, m: MatchedRecordings, names: dict[str, tuple[str, int]]) -> list[tuple[str, str]]:
+    by_rec: dict[str, list[str]] = {}
+    for name, (rec, _) in sorted(names.items()):
+        by_rec.setdefault(rec, []).append(name)
+    pairs = set()
+    for seq in by_rec.values():
+        for a in range(len(seq)):
+            for b in range(a + 1, min(a + 1 + conf["temporal_window"], len(seq))):
+                pairs.add((seq[a], seq[b]))
+    vocab = retrieval.Vocabulary.learn(retrieval.confs["vlad64"], list(m.features.values()))
+    order = sorted(names)
+    g = np.stack([vocab.vlad(m.features[names[n][0]].descriptors(names[n][1])) for n in order])
+    rec_of = np.array([names[n][0] for n in order])
+    sim = g @ g.T
+    for a in range(len(order)):
+        other = np.flatnonzero(rec_of != rec_of[a])
+        for b in other[np.argsort(-sim[a, other])[:conf["cross_top_k"]]]:
+            pairs.add(tuple(sorted((order[a], order[b]))))
+    return sorted(pairs)
+
+
+def _cam_from_world(image) -> np.ndarray:
+    T = np.eye(4)
+    T[:3] = image.cam_from_world().matrix()
+    return T
+
+
+def _convert(rec_model, names: dict[str, tuple[str, int]], m: MatchedRecordings) -> Model3D:
+    cam = next(iter(rec_model.cameras.values()))
+    K = cam.calibration_matrix()
+    size = m.frames["query"].size
+    camera = PinholeCamera(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) - 0.5, float(K[1, 2]) - 0.5, *size)
+    point_ids = sorted(rec_model.points3D.keys())
+    index = {pid: k for k, pid in enumerate(point_ids)}
+    points = np.array([rec_model.points3D[p].xyz for p in point_ids]) if point_ids else np.zeros((0, 3))
+    model = Model3D(True, f"{rec_model.num_reg_images()} keyframes registered", camera, {}, points, {})
+    for image in rec_model.images.values():
+        if not image.has_pose:
+            continue
+        rec, i = names[image.name]
+        model.poses.setdefault(rec, {})[i] = _cam_from_world(image)
+        kp, pt = [], []
+        for k, p2d in enumerate(image.points2D):
+            if p2d.has_point3D():
+                kp.append(k)
+                pt.append(index[p2d.point3D_id])
+        model.observations[(rec, i)] = (np.array(kp, int), np.array(pt, int))
+    return model
+
+
+def _register_remaining(conf: dict, rec_model, model: Model3D, m: MatchedRecordings) -> None:
+    """Absolute pose of every non-keyframe against the 3-D points of its nearest keyframes."""
+    import pycolmap
+
+    cam = next(iter(rec_model.cameras.values()))
+    for rec, fs in m.frames.items():
+        keys = sorted(model.poses.get(rec, {}))
+        if not keys:
+            continue
+        feats = m.features[rec]
+        for i in range(len(fs)):
+            if i in model.poses[rec]:
+                continue
+            near = sorted(keys, key=lambda k: abs(k - i))[:2]
+            p2, p3, kp_ids, pt_ids = [], [], [], []
+            for k in near:
+                kp_k, pt_k = model.observations[(rec, k)]
+                if len(kp_k) == 0:
+                    continue
+                mm = match.match_descriptors(match.confs["mnn-ratio"], feats.descriptors(i), feats.descriptors(k)[kp_k])
+                p2.append(feats.keypoints(i)[mm[:, 0]])
+                p3.append(model.points[pt_k[mm[:, 1]]])
+                kp_ids.append(mm[:, 0])
+                pt_ids.append(pt_k[mm[:, 1]])
+            if not p2 or sum(len(x) for x in p2) < conf["min_pose_inliers"]:
+                continue
+            p2, p3 = np.concatenate(p2) + 0.5, np.concatenate(p3)
+            res = pycolmap.estimate_and_refine_absolute_pose(p2, p3, cam)
+            if res is None or res["num_inliers"] < conf["min_pose_inliers"]:
+                continue
+            T = np.eye(4)
+            T[:3] = res["cam_from_world"].matrix()
+            model.poses[rec][i] = T
+            inl = np.asarray(res["inlier_mask"], bool)
+            model.observations[(rec, i)] = (np.concatenate(kp_ids)[inl], np.concatenate(pt_ids)[inl])
+
+
+def _save(work: Path, model: Model3D) -> Model3D:
+    obs_keys = [f"{r}/{i}" for (r, i) in model.observations]
+    np.savez(work / "model.npz", points=model.points,
+             **{f"kp:{k}": v[0] for k, v in zip(obs_keys, model.observations.values())},
+             **{f"pt:{k}": v[1] for k, v in zip(obs_keys, model.observations.values())})
+    write_json(work / "model.json", {
+        "ok": model.ok, "reason": model.reason, "camera": model.camera.to_dict() if model.camera else None,
+        "poses": {rec: {str(i): T.tolist() for i, T in d.items()} for rec, d in model.poses.items()}})
+    return model
+
+
+def _load(work: Path) -> Model3D:
+    meta = json.loads((work / "model.json").read_text())
+    arrays = np.load(work / "model.npz")
+    obs = {}
+    for key in arrays.files:
+        if key.startswith("kp:"):
+            rec, i = key[3:].rsplit("/", 1)
+            obs[(rec, int(i))] = (arrays[key], arrays["pt:" + key[3:]])
+    return Model3D(meta["ok"], meta["reason"], PinholeCamera.from_dict(meta["camera"]) if meta["camera"] else None,
+                   {rec: {int(i): np.array(T) for i, T in d.items()} for rec, d in meta["poses"].items()},
+                   arrays["points"], obs)
+
+
+# ------------------------------------------------------------------------------ object warps
+
+def plane_warp(conf: dict, model: Model3D, target: str, t_frame: int, t_keypoints: np.ndarray,
+               t_mask: np.ndarray, q_frame: int) -> Warp:
+    """Homography induced by the plane through the object's triangulated points."""
+    mode = "colmap-plane"
+    if not (model.ok and model.registered(target, t_frame) and model.registered("query", q_frame)):
+        return Warp(mode, None, 0, False, model.reason if not model.ok else "frame not registered")
+    ids = np.unique(model.object_points(target, t_frame, t_keypoints, t_mask))
+    support = ""
+    if len(ids) < conf["plane_min_points"]:  # a thin object: fit it with its immediate support
+        k = 2 * conf["support_px"] + 1
+        grown = cv2.dilate(t_mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        ids = np.unique(model.object_points(target, t_frame, t_keypoints, grown))
+        support = f" (object + {conf['support_px']} px around it)"
+    if len(ids) < conf["plane_min_points"]:
+        return Warp(mode, None, len(ids), False, f"{len(ids)} triangulated points{support} (< {conf['plane_min_points']})")
+    Ta, Tq = model.poses[target][t_frame], model.poses["query"][q_frame]
+    pts_a = model.points[ids] @ Ta[:3, :3].T + Ta[:3, 3]
+    c = np.median(pts_a, 0)
+    _, _, vt = np.linalg.svd(pts_a - c)
+    n = vt[2]
+    d = float(n @ c)
+    if abs(d) < 1e-3 * np.linalg.norm(c):
+        return Warp(mode, None, len(ids), False, "the fitted plane passes through the camera")
+    T = Tq @ np.linalg.inv(Ta)  # query_from_target
+    K = model.camera.K
+    H = K @ (T[:3, :3] + np.outer(T[:3, 3], n) / d) @ np.linalg.inv(K)
+    if not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+        return Warp(mode, None, len(ids), False, "non-finite plane homography")
+    return Warp(mode, H / H[2, 2], len(ids), True, f"plane through {len(ids)} points{support}")
+
+
+def hull_mask(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray, np.ndarray]],
+              q_frame: int) -> tuple[np.ndarray | None, str]:
+    """Visual hull of an object carved from its masks in registered ``views`` [(recording, frame,
+    keypoints, mask)] — from every recording that holds it, for wide baselines — projected into
+    query frame ``q_frame``: (mask or None, reason)."""
+    if not (model.ok and model.registered("query", q_frame)):
+        return None, model.reason if not model.ok else "query frame not registered"
+    views = [v for v in views if model.registered(v[0], v[1])]
+    if len(views) > conf["hull_frames"]:
+        views = [views[k] for k in np.linspace(0, len(views) - 1, conf["hull_frames"]).round().astype(int)]
+    if len(views) < 2:
+        return None, f"object segmented in {len(views)} registered frames (< 2)"
+    ids = np.unique(np.concatenate([model.object_points(r, f, kp, mk) for r, f, kp, mk in views]))
+    if len(ids) < 4:
+        return None, f"{len(ids)} triangulated object points (< 4)"
+    pts = model.points[ids]
+    lo, hi = np.percentile(pts, 5, 0), np.percentile(pts, 95, 0)
+    pad = conf["hull_margin"] * np.maximum(hi - lo, 1e-3) + 1e-3
+    lo, hi = lo - pad, hi + pad
+    g = conf["hull_grid"]
+    axes = [np.linspace(lo[k], hi[k], g) for k in range(3)]
+    voxels = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    keep = np.ones(len(voxels), bool)
+    for r, f, _, mk in views:
+        uv, z = project(model.camera, model.poses[r][f], voxels)
+        x, y = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        h, w = mk.shape
+        inside = (z > 0) & (x >= 0) & (x < w) & (y >= 0) & (y < h)
+        ok = np.zeros(len(voxels), bool)
+        ok[inside] = mk[y[inside], x[inside]]
+        keep &= ok | ~inside  # a view that does not see the voxel cannot carve it
+    keep_pts = voxels[keep]
+    if len(keep_pts) == 0:
+        return None, "the masks carve the hull away (inconsistent masks or poses)"
+    uv, z = project(model.camera, model.poses["query"][q_frame], keep_pts)
+    voxel = float(np.max((hi - lo) / (g - 1)))
+    out = np.zeros((model.camera.height, model.camera.width), np.uint8)
+    front = z > 0.01
+    for (u, v), zz in zip(uv[front], z[front]):
+        r = max(int(np.ceil(0.6 * model.camera.fx * voxel / zz)), 1)
+        cv2.circle(out, (int(round(u)), int(round(v))), r, 1, -1)
+    recs = sorted({v[0] for v in views})
+    return out.astype(bool), f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"

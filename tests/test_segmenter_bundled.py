@@ -1,0 +1,56 @@
+"""The bundled segmenter: trained by the project's own command, run through the SAM v1 adapter."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from annotator.cli import main as cli
+from annotator.segment import Predictor, data, evaluate, train
+from annotator.segment.onnx_models import BUNDLED_DIR, Sam1Onnx
+
+
+def test_training_command_exports_a_sam_v1_contract_model(tmp_path):
+    info = train.main(train.confs["smoke"], tmp_path / "model", tmp_path / "cache", progress=False)
+    assert (tmp_path / "model" / "model.json").is_file() and info["train_frames"] > 0
+    p = Predictor(str(tmp_path / "model"))
+    assert isinstance(p.model, Sam1Onnx)  # the same adapter as a user's SAM / MobileSAM export
+    p.set_image(np.zeros((120, 160, 3), np.uint8))
+    pred = p.predict(box=[20, 20, 80, 90])
+    assert pred.masks.shape == (3, 120, 160) and pred.low_res.shape == (3, 256, 256)
+
+
+def test_bundled_model_is_shipped_small():
+    files = [BUNDLED_DIR / n for n in ("encoder.onnx", "decoder.onnx", "model.json", "MODEL_CARD.md")]
+    assert all(f.is_file() for f in files)
+    assert sum(f.stat().st_size for f in files) <= 20 * 2**20
+
+
+def test_bundled_model_segments_held_out_objects():
+    """Held-out generated frames (seeds never used in training): a tight box and three clicks
+    must reach the bar the issue sets (box IoU >= 0.85, one click >= 0.7)."""
+    result = evaluate.evaluate_synthetic("bundled", seed=0, pairs=2, preset="default", per_recording=3, progress=False)
+    assert result["objects"] >= 20
+    assert result["box_iou"] >= 0.85
+    assert result["click1_iou"] >= 0.7
+    assert result["click3_iou"] >= result["click1_iou"]
+
+
+def test_evaluating_on_training_seeds_is_refused(capsys):
+    info = json.loads((BUNDLED_DIR / "model.json").read_text())
+    code = cli(["-q", "eval", "segmenter", "--seed", str(info["train_seeds"][0]), "--pairs", "1"])
+    assert code == 2 and "overlap" in capsys.readouterr().err
+
+
+def test_corrective_click_targets_the_largest_error():
+    gt = np.zeros((50, 50), bool)
+    gt[10:40, 10:40] = True
+    pred = gt.copy()
+    pred[10:40, 25:40] = False  # missed the right half
+    point, label = data.corrective_click(pred, gt)
+    assert label == 1 and 25 <= point[0] < 40 and 10 <= point[1] < 40
+    pred = gt.copy()
+    pred[0:8, 0:50] = True  # a false band on top
+    assert data.corrective_click(pred, gt)[1] == 0
+    assert data.corrective_click(gt, gt) is None

@@ -1,0 +1,121 @@
+"""3-D warps: the visual hull and the plane-induced homography on exact geometry, the fallback
+to homography, and the COLMAP reconstruction against ground-truth poses."""
+
+import json
+
+import numpy as np
+import pytest
+
+from annotator.geometry import PinholeCamera, look_at, project
+from annotator.matching import pipeline
+from annotator.metrics import iou
+from annotator.warps import auto, colmap
+from annotator.warps.colmap import Model3D
+from annotator.warps.homography import warp_mask
+
+CAM = PinholeCamera.from_fov(320, 240, 60)
+CUBE_LO, CUBE_HI = np.array([-0.1, -0.1, 0.0]), np.array([0.1, 0.1, 0.2])
+
+
+def _cube_mask(pose: np.ndarray) -> np.ndarray:
+    """Exact silhouette of the cube (ray casting against the box, slab method)."""
+    rays_cam = CAM.pixel_rays().reshape(-1, 3)
+    R, t = pose[:3, :3], pose[:3, 3]
+    origin = -R.T @ t
+    d = rays_cam @ R  # world directions
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (CUBE_LO - origin) / d, (CUBE_HI - origin) / d
+    near = np.minimum(t0, t1).max(1)
+    far = np.maximum(t0, t1).min(1)
+    return ((near <= far) & (far > 0)).reshape(CAM.height, CAM.width)
+
+
+def _cube_model(poses: dict[str, dict[int, np.ndarray]]) -> tuple[Model3D, np.ndarray]:
+    g = np.linspace(0, 1, 5)
+    surf = np.array([[x, y, z] for x in g for y in g for z in g if min(x, y, z) == 0 or max(x, y, z) == 1])
+    points = CUBE_LO + surf * (CUBE_HI - CUBE_LO)
+    model = Model3D(True, "exact", CAM, poses, points, {})
+    for rec, frames in poses.items():
+        for f, T in frames.items():
+            uv, z = project(CAM, T, points)
+            model.observations[(rec, f)] = (np.arange(len(points)), np.arange(len(points)))
+    return model, points
+
+
+def _orbit(angle_deg: float, radius: float = 1.0, height: float = 0.6) -> np.ndarray:
+    a = np.radians(angle_deg)
+    return look_at([radius * np.cos(a), radius * np.sin(a), height], [0, 0, 0.1])
+
+
+def test_visual_hull_of_a_box_projects_close_to_its_true_silhouette():
+    """Masks from views 60° and more apart carve the cube; in a new distant view the hull's
+    projection matches the exact silhouette, where a plane-induced warp does not."""
+    views = {"auxiliary": {i: _orbit(a) for i, a in enumerate([0, 60, 120, 200, 280])}, "query": {0: _orbit(160, 0.9, 0.9)}}
+    model, points = _cube_model(views)
+    conf = colmap.confs["default"]
+    hull_views = [("auxiliary", f, None, _cube_mask(T)) for f, T in views["auxiliary"].items()]
+    model.object_points = lambda rec, f, kp, mask: np.arange(len(points))  # every point is on the object
+    mask, why = colmap.hull_mask(conf, model, hull_views, 0)
+    truth = _cube_mask(views["query"][0])
+    assert mask is not None and "5 views" in why
+    assert iou(mask, truth) > 0.85
+    # the best single 2-D warp of the nearest view's mask: the homography of the cube's top face
+    top = np.flatnonzero(points[:, 2] == CUBE_HI[2])
+    model.object_points = lambda rec, f, kp, mask: top
+    plane = colmap.plane_warp(conf, model, "auxiliary", 3, None, _cube_mask(views["auxiliary"][3]), 0)
+    assert plane.reliable
+    planar_iou = iou(warp_mask(plane.H, _cube_mask(views["auxiliary"][3]), (CAM.width, CAM.height)), truth)
+    assert iou(mask, truth) > planar_iou + 0.1
+
+
+def test_plane_induced_homography_is_exact_for_a_planar_object():
+    views = {"auxiliary": {0: _orbit(0)}, "query": {0: _orbit(40, 1.2, 0.8)}}
+    lo, hi = CUBE_LO.copy(), CUBE_HI.copy()
+    model, points = _cube_model(views)
+    top = points[points[:, 2] == hi[2]]  # a flat square: the cube's top face
+    model.points = top
+    model.object_points = lambda rec, f, kp, mask: np.arange(len(top))
+    w = colmap.plane_warp(colmap.confs["default"], model, "auxiliary", 0, None, np.ones((240, 320), bool), 0)
+    uv_a, _ = project(CAM, views["auxiliary"][0], top)
+    uv_q, _ = project(CAM, views["query"][0], top)
+    assert np.abs(w.warp_points(uv_a) - uv_q).max() < 1e-6
+
+
+def test_auto_falls_back_to_homography_when_the_model_failed():
+    rng = np.random.default_rng(0)
+    kp_t = rng.uniform(0, [320, 240], (300, 2)).astype(np.float32)
+    kp_q = kp_t + [6.0, -4.0]
+    matches = np.stack([np.arange(300), np.arange(300)], 1)
+    mask = np.zeros((240, 320), bool)
+    mask[100:140, 150:200] = True
+    failed = Model3D(False, "only 20% of the keyframes registered")
+    out = auto.object_warps(colmap.confs["default"], kp_t, kp_q, matches, 0, mask, 0, (320, 240), failed, "auxiliary", [])
+    assert not out["colmap-plane"].reliable and "20%" in out["colmap-plane"].reason
+    assert out["auto"].reliable and out["auto"].reason.startswith("homography-local")
+    shifted = np.roll(np.roll(mask, 6, 1), -4, 0)
+    assert iou(out["auto"].mask, shifted) > 0.95
+
+
+def test_reconstruction_of_a_generated_pair_matches_ground_truth(tmp_path):
+    """The bundled example (65-69 frames per recording): one model, rotations within 2° of
+    the truth over the whole sweep."""
+    from pathlib import Path
+
+    pair = Path(__file__).parent.parent / "examples" / "pair_0000"
+    meta = json.loads((pair / "meta.json").read_text())
+    recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
+    m = pipeline.main(pipeline.confs["default"], recs, tmp_path, progress=False)
+    model = colmap.reconstruct(colmap.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
+    assert model.ok, model.reason
+    gt = json.loads((pair / "gt" / "cameras.json").read_text())
+    for rec in recs:
+        reg = sorted(model.poses[rec])
+        assert len(reg) >= 0.9 * len(m.frames[rec])
+        a = reg[0]
+        for b in reg[1:]:  # rotation relative to the first frame agrees with the truth
+            est = model.poses[rec][b][:3, :3] @ model.poses[rec][a][:3, :3].T
+            true = np.array(gt[rec][b])[:3, :3] @ np.array(gt[rec][a])[:3, :3].T
+            assert np.degrees(np.arccos(np.clip((np.trace(est @ true.T) - 1) / 2, -1, 1))) < 2.0
+    reg = sorted(model.poses["query"])
+    again = colmap.reconstruct(colmap.confs["default"], m, tmp_path, None)  # reused from the cache
+    assert sorted(again.poses["query"]) == reg
