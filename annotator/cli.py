@@ -148,6 +148,40 @@ def cmd_eval_matching(args) -> None:
     print(json.dumps(result))
 
 
+def cmd_match(args) -> None:
+    from annotator.matching import pipeline
+
+    conf = pipeline.confs["default"]
+    conf = dict(conf, ingest=dict(conf["ingest"], max_side=args.max_side))
+    m = pipeline.main(conf, {"query": args.query, "target": args.target}, args.out, targets=("target",),
+                      progress=not args.quiet)
+    fq, ft = m.frames["query"], m.frames["target"]
+    rows = []
+    for fm in m.matches["target"]:
+        q, t = fq.source_indices[fm.query], ft.source_indices[fm.target]
+        rows.append({"query_frame": q, "target_frame": t, "inliers": fm.inliers, "confidence": fm.confidence,
+                     "flagged": fm.flagged, "reason": fm.reason,
+                     "neighbourhood": [ft.source_indices[j] for j in fm.neighbourhood]})
+        if not args.json:
+            flag = f"  FLAGGED: {fm.reason}" if fm.flagged else ""
+            print(f"query {q:5d} -> target {t:5d}  inliers {fm.inliers:4d}  confidence {fm.confidence:.2f}{flag}")
+    print(json.dumps({"matches": rows, "flagged": sum(r["flagged"] for r in rows), "written":
+                      str(args.out / "matches" / "query_to_target.json")}))
+
+
+def cmd_bench_matching(args) -> None:
+    import tempfile
+
+    from annotator.matching import benchmark
+
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = benchmark.main(args.frames, args.size, args.seed, args.work or Path(tmp), progress=not args.quiet)
+    for row in rows:
+        print(f"{row['frames_per_recording']} frames/recording: "
+              + ", ".join(f"{k} {v:.1f} ms/frame" for k, v in row["ms_per_query_frame"].items()))
+    print(json.dumps({"matching_benchmark": rows}))
+
+
 def _add_synth_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pairs", type=int, default=1, help="number of pairs (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed; pair i depends only on (seed, i)")
@@ -199,6 +233,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="frame rate of an image folder")
     p.set_defaults(func=cmd_ingest)
 
+    p = sub.add_parser("match", help="match every query frame to a frame of another recording",
+                       description="Retrieval + geometric verification + temporal consistency; writes "
+                                   "OUT/matches/query_to_target.json and prints one line per query frame.")
+    p.add_argument("--query", type=Path, required=True, help="query video or image folder")
+    p.add_argument("--target", type=Path, required=True, help="auxiliary or reference video or image folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (caches are reused on rerun)")
+    p.add_argument("--max-side", type=int, default=640, help="working resolution: longest side")
+    p.add_argument("--json", action="store_true", help="print only the JSON line")
+    p.set_defaults(func=cmd_match)
+
     p = sub.add_parser("train", help="train the project's own models")
     tsub = p.add_subparsers(dest="train", required=True, metavar="WHAT")
     t = tsub.add_parser("segmenter", help="train the bundled promptable segmenter on generated frames")
@@ -233,6 +277,13 @@ def build_parser() -> argparse.ArgumentParser:
     b = bsub.add_parser("synth", help="generation time per pair (run under 'taskset -c 0' for one core)")
     _add_synth_options(b)
     b.set_defaults(func=cmd_bench_synth)
+    b = bsub.add_parser("matching", help="per-frame matching/warp cost for growing recordings, COLMAP time")
+    b.add_argument("--frames", type=lambda s: [int(x) for x in s.split(",")], default=[100, 300, 1000],
+                   help="recording lengths, e.g. 100,300,1000")
+    b.add_argument("--size", type=_size, default=[640, 480])
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")
+    b.set_defaults(func=cmd_bench_matching)
     return parser
 
 

@@ -82,3 +82,38 @@ def test_overlap_ground_truth_is_highest_for_the_same_pose(clean_pair):
     ov = groundtruth.overlap_matrix(clean_pair, "query", "query")
     assert np.allclose(np.diag(ov), ov.max(1))
     assert np.diag(ov).min() > 0.95
+
+
+def test_cli_match_on_real_tum_frames(tmp_path, capsys):
+    """TUM fr3 office, odd frames against even ones: the true match of frame 2k+1 is 2k or 2k+2."""
+    import json
+    import os
+    from pathlib import Path
+
+    from annotator.cli import main as cli
+
+    src = Path(__file__).parents[2] / "shared" / "data" / "real" / "tum_fr3_long_office"
+    frames = sorted(p for p in src.iterdir() if p.suffix == ".jpg")
+    for parity in ("even", "odd"):
+        (tmp_path / parity).mkdir()
+    for k, f in enumerate(frames):
+        os.symlink(f, tmp_path / ("even" if k % 2 == 0 else "odd") / f.name)
+    assert cli(["-q", "match", "--query", str(tmp_path / "odd"), "--target", str(tmp_path / "even"),
+                "--out", str(tmp_path / "out"), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["matches"]
+    assert len(rows) == len(frames) // 2
+    for r in rows:  # folder positions: odd k is frame 2k+1; even j is frame 2j
+        assert r["target_frame"] in (r["query_frame"], r["query_frame"] + 1) and not r["flagged"]
+
+
+def test_recordings_of_different_sizes_are_refused(tmp_path, capsys):
+    import cv2
+
+    from annotator.cli import main as cli
+
+    for name, size in (("a", (64, 48)), ("b", (80, 60))):
+        (tmp_path / name).mkdir()
+        for i in range(3):
+            cv2.imwrite(str(tmp_path / name / f"{i}.png"), np.random.default_rng(i).integers(0, 255, (*size[::-1], 3), np.uint8))
+    assert cli(["-q", "match", "--query", str(tmp_path / "a"), "--target", str(tmp_path / "b"), "--out", str(tmp_path / "o")]) == 2
+    assert "different working sizes" in capsys.readouterr().err

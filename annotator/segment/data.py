@@ -95,7 +95,7 @@ def bbox(mask: np.ndarray) -> np.ndarray:
 
 def _random_prompt(rng: np.random.Generator, mask: np.ndarray, low_res: int):
     """(points (N, 2), labels (N,), mask_input (low_res, low_res) or None) for one object."""
-    kind = rng.choice(["box", "click", "clicks", "box_click", "mask"], p=[0.35, 0.25, 0.2, 0.05, 0.15])
+    kind = rng.choice(["box", "click", "clicks", "box_click", "mask", "correct"], p=[0.3, 0.2, 0.15, 0.05, 0.1, 0.2])
     pts, labels, mask_input = [], [], None
     x0, y0, x1, y1 = bbox(mask)
     w, h = x1 - x0 + 1, y1 - y0 + 1
@@ -107,7 +107,7 @@ def _random_prompt(rng: np.random.Generator, mask: np.ndarray, low_res: int):
         k = inside[rng.choice(len(inside), p=p / p.sum())]
         return [k % mask.shape[1], k // mask.shape[1]]
 
-    if kind in ("click", "clicks", "box_click", "mask"):
+    if kind in ("click", "clicks", "box_click", "mask", "correct"):
         pts.append(interior_click(2.0))
         labels.append(1)
     if kind == "clicks":
@@ -126,15 +126,40 @@ def _random_prompt(rng: np.random.Generator, mask: np.ndarray, low_res: int):
         b = np.array([x0, y0, x1, y1]) + jitter
         pts += [[b[0], b[1]], [b[2], b[3]]]
         labels += [2, 3]
-    if kind == "mask":
-        m = mask.astype(np.uint8)
-        k = int(rng.integers(1, 6)) * 2 + 1
-        m = cv2.dilate(m, np.ones((k, k), np.uint8)) if rng.random() < 0.5 else cv2.erode(m, np.ones((k, k), np.uint8))
-        shift = rng.normal(0, 4, 2)
-        m = cv2.warpAffine(m, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), m.shape[::-1])
+    if kind in ("mask", "correct"):  # a rough previous mask; "correct" adds clicks on its errors
+        m = _perturbed(rng, mask, strong=kind == "correct")
+        if kind == "correct":
+            prev = m.astype(bool)
+            for _ in range(int(rng.integers(1, 3))):
+                click = corrective_click(prev, mask)
+                if click is None:
+                    break
+                pts.append(click[0].tolist())
+                labels.append(click[1])
+                prev = _fix_region(prev, mask, click[0])
         small = cv2.resize(m.astype(np.float32), (low_res, low_res), interpolation=cv2.INTER_AREA)
         mask_input = (cv2.GaussianBlur(small, (0, 0), 1.0) - 0.5) * 12
     return np.array(pts, np.float32), np.array(labels, np.float32), mask_input
+
+
+def _perturbed(rng: np.random.Generator, mask: np.ndarray, strong: bool) -> np.ndarray:
+    """The mask grown or shrunk and shifted: what a previous, imperfect prediction looks like."""
+    m = mask.astype(np.uint8)
+    k = int(rng.integers(1, 12 if strong else 6)) * 2 + 1
+    m = cv2.dilate(m, np.ones((k, k), np.uint8)) if rng.random() < 0.5 else cv2.erode(m, np.ones((k, k), np.uint8))
+    shift = rng.normal(0, 12 if strong else 4, 2)
+    return cv2.warpAffine(m, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), m.shape[::-1])
+
+
+def _fix_region(pred: np.ndarray, gt: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """``pred`` with the error region under ``point`` corrected (the effect of that click)."""
+    err = (pred != gt).astype(np.uint8)
+    _, comp = cv2.connectedComponents(err)
+    label = comp[int(point[1]), int(point[0])]
+    out = pred.copy()
+    if label:
+        out[comp == label] = gt[comp == label]
+    return out
 
 
 class CropSampler:

@@ -25,8 +25,8 @@ from annotator.segment.modeling.segmenter import PromptableSegmenter
 
 confs = {
     "bundled": {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
-                "iters": 1200, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
-                "val_every": 200, "seed": 0, "threads": 2},
+                "iters": 2400, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
+                "val_every": 300, "seed": 0, "threads": 2},
     "smoke": {"train_pairs": 2, "hard_pairs": 0, "val_pairs": 1, "frames_per_recording": 3,
               "iters": 4, "batch": 2, "prompts": 2, "crop": 256, "lr": 1e-3, "weight_decay": 1e-4,
               "val_every": 2, "seed": 0, "threads": 2},

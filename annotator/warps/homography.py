@@ -12,7 +12,7 @@ import numpy as np
 
 confs = {
     "global": {"ransac_px": 3.0, "min_inliers": 15, "min_spread": 0.04, "margin": None},
-    "local": {"ransac_px": 3.0, "min_inliers": 12, "min_spread": 0.02, "margin": 1.0},
+    "local": {"ransac_px": 3.0, "min_inliers": 12, "min_spread": 0.02, "margin": 2.0, "margin_up": 0.25},
 }
 
 
@@ -40,10 +40,11 @@ def warp_points(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def warp_mask(H: np.ndarray, mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Nearest-neighbour warp of a boolean mask into an image of ``size`` (W, H)."""
-    out = cv2.warpPerspective(mask.astype(np.uint8), H, tuple(size), flags=cv2.INTER_NEAREST,
+    """Warp a boolean mask into an image of ``size`` (W, H): bilinear, then > 0.5, so the
+    boundary lands where the continuous warp puts it (nearest-neighbour loses ~0.5 px a side)."""
+    out = cv2.warpPerspective(mask.astype(np.float32), H, tuple(size), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return out.astype(bool)
+    return out > 0.5
 
 
 def warp_image(H: np.ndarray, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -113,8 +114,10 @@ def global_warp(src_kp: np.ndarray, dst_kp: np.ndarray, matches: np.ndarray, ima
 
 def local_warp(src_kp: np.ndarray, dst_kp: np.ndarray, matches: np.ndarray, src_mask: np.ndarray, image_size,
                conf=None) -> Warp:
-    """Homography from the matches whose source keypoint lies near the object (its box grown
-    by ``margin`` × its size, at least 24 px each way)."""
+    """Homography from the matches whose source keypoint lies near the object: its box grown
+    by ``margin`` × its size sideways and downwards, ``margin_up`` × upwards (at least 24 px
+    sideways and down). Objects rest on surfaces, which the image shows around and below
+    them; above them is mostly the background, another plane."""
     conf = conf or confs["local"]
     ys, xs = np.nonzero(src_mask)
     if len(xs) == 0:
@@ -123,7 +126,9 @@ def local_warp(src_kp: np.ndarray, dst_kp: np.ndarray, matches: np.ndarray, src_
     mx = max(conf["margin"] * (x1 - x0), 24)
     my = max(conf["margin"] * (y1 - y0), 24)
     p = src_kp[matches[:, 0]]
-    near = (p[:, 0] >= x0 - mx) & (p[:, 0] <= x1 + mx) & (p[:, 1] >= y0 - my) & (p[:, 1] <= y1 + my)
+    up = conf["margin_up"] * (y1 - y0)
+    near = (p[:, 0] >= x0 - mx) & (p[:, 0] <= x1 + mx) & (p[:, 1] >= y0 - up) & (p[:, 1] <= y1 + my)
     sel = matches[near]
-    return estimate(src_kp[sel[:, 0]], dst_kp[sel[:, 1]], conf, image_size, (x0 - mx, y0 - my, x1 + mx, y1 + my),
+    return estimate(src_kp[sel[:, 0]], dst_kp[sel[:, 1]], conf, image_size, (x0 - mx, y0 - up, x1 + mx, y1 + my),
                     mode="homography-local")
+
