@@ -19,8 +19,19 @@ def test_homography_is_recovered_from_noisy_matches_with_outliers():
     assert np.abs(w.warp_points(grid) - hg.warp_points(H, grid)).max() < 1.0
 
 
+def test_warp_image_mask_and_points_share_one_pixel_convention():
+    """A pure translation by whole pixels moves image, mask and points identically."""
+    H = np.array([[1.0, 0, 7.0], [0, 1.0, 3.0], [0, 0, 1.0]])
+    img = np.random.default_rng(0).integers(0, 255, (60, 80, 3), np.uint8)
+    mask = img[..., 0] > 128
+    w = hg.Warp("homography-global", H, 100, True, "test")
+    np.testing.assert_array_equal(w.warp_image(img, (80, 60))[3:, 7:], img[:-3, :-7])
+    np.testing.assert_array_equal(w.warp_mask(mask, (80, 60))[3:, 7:], mask[:-3, :-7])
+    np.testing.assert_allclose(w.warp_points([[10, 20]]), [[17, 23]])
+
+
 def test_warp_mask_and_points_agree():
-    H = np.array([[1.0, 0, 20.5], [0, 1.0, -10.0], [0, 0, 1.0]])
+    H = np.array([[1.0, 0, 20.25], [0, 1.0, -10.0], [0, 0, 1.0]])  # sub-pixel: area is kept
     mask = np.zeros((120, 160), bool)
     mask[30:60, 40:90] = True
     out = hg.warp_mask(H, mask, (160, 120))

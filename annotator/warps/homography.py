@@ -32,6 +32,9 @@ class Warp:
     def warp_mask(self, mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         return warp_mask(self.H, mask, size)
 
+    def warp_image(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        return warp_image(self.H, image, size)
+
 
 def warp_points(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     p = np.asarray(pts, np.float64).reshape(-1, 2)
