@@ -148,6 +148,18 @@ def cmd_eval_matching(args) -> None:
     print(json.dumps(result))
 
 
+def cmd_score(args) -> None:
+    from annotator import score
+
+    result = score.main(args.labels, args.pred, resolution=args.resolution or None, flag_threshold=args.flag_threshold)
+    if not args.json:
+        print(score.table(result))
+    if not args.frames:
+        for r in result["pairs"]:
+            r.pop("frame_scores")
+    print(json.dumps(result))
+
+
 def cmd_match(args) -> None:
     from annotator.matching import pipeline
 
@@ -232,6 +244,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-side", type=int, default=640, help="working resolution: longest side (0 = as is)")
     p.add_argument("--fps", type=float, help="frame rate of an image folder")
     p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("score", help="score change predictions against labels (the paper's frame-wise F1 and more)",
+                       description="Frame-wise F1 as the paper's public code defines it, IoU, precision, recall, "
+                                   "false-alarm rate on empty-label frames, flagged-frame hit rate; per pair, "
+                                   "overall, and stratified by video length and number of changes when known.")
+    p.add_argument("--labels", type=Path, required=True, help="a label folder, a generated pair, or a folder of them")
+    p.add_argument("--pred", type=Path, required=True, help="the prediction folder (or a folder of them, named as the pairs)")
+    p.add_argument("--resolution", type=int, default=1024, help="score at RxR as the paper does (0 = native)")
+    p.add_argument("--flag-threshold", type=float, default=0.005, help="a frame is flagged when this share of it is predicted changed")
+    p.add_argument("--frames", action="store_true", help="include per-frame scores in the JSON")
+    p.add_argument("--json", action="store_true", help="print only the JSON line")
+    p.set_defaults(func=cmd_score)
 
     p = sub.add_parser("match", help="match every query frame to a frame of another recording",
                        description="Retrieval + geometric verification + temporal consistency; writes "
