@@ -109,7 +109,7 @@ SAM2_ENCODER_OUTPUTS = {"high_res_feats_0", "high_res_feats_1", "image_embed"}
 class Sam1Onnx(OnnxSegmenter):
     name = "sam1"
 
-    def __init__(self, encoder_path: Path, decoder_path: Path, encoder, decoder):
+    def __init__(self, encoder_path: Path, encoder, decoder):
         self.encoder, self.decoder = encoder, decoder
         self.transform = ResizeLongestSide(1024)
         ins, outs = _signature(encoder)
@@ -158,7 +158,7 @@ class Sam1Onnx(OnnxSegmenter):
 class Sam2Onnx(OnnxSegmenter):
     name = "sam2"
 
-    def __init__(self, encoder_path: Path, decoder_path: Path, encoder, decoder):
+    def __init__(self, encoder_path: Path, encoder, decoder):
         self.encoder, self.decoder = encoder, decoder
         self.transform = Stretch(1024)
         ins, outs = _signature(encoder)
@@ -228,10 +228,10 @@ def load_segmenter(model: str | Path = "bundled") -> OnnxSegmenter:
     found = f"found inputs {sorted(ins)}, outputs {sorted(outs)}"
     if SAM1_DECODER_INPUTS <= set(ins) and SAM1_DECODER_OUTPUTS <= set(outs):
         _check_dtypes(dec_path, ins, SAM1_DECODER_INPUTS)
-        return Sam1Onnx(enc_path, dec_path, encoder, decoder)
+        return Sam1Onnx(enc_path, encoder, decoder)
     if SAM2_DECODER_INPUTS <= set(ins) and SAM2_DECODER_OUTPUTS <= set(outs):
         _check_dtypes(dec_path, ins, SAM2_DECODER_INPUTS)
-        return Sam2Onnx(enc_path, dec_path, encoder, decoder)
+        return Sam2Onnx(enc_path, encoder, decoder)
     raise InputError(
         f"{dec_path}: not a SAM-family decoder. Expected SAM v1 inputs {sorted(SAM1_DECODER_INPUTS)} and outputs "
         f"{sorted(SAM1_DECODER_OUTPUTS)}, or SAM2 inputs {sorted(SAM2_DECODER_INPUTS)} and outputs "
