@@ -177,8 +177,26 @@ def cmd_match(args) -> None:
         if not args.json:
             flag = f"  FLAGGED: {fm.reason}" if fm.flagged else ""
             print(f"query {q:5d} -> target {t:5d}  inliers {fm.inliers:4d}  confidence {fm.confidence:.2f}{flag}")
-    print(json.dumps({"matches": rows, "flagged": sum(r["flagged"] for r in rows), "written":
-                      str(args.out / "matches" / "query_to_target.json")}))
+    result = {"matches": rows, "flagged": sum(r["flagged"] for r in rows),
+              "written": str(args.out / "matches" / "query_to_target.json")}
+    if args.reconstruct:
+        from annotator.geometry import PinholeCamera
+        from annotator.warps import colmap
+
+        intr = None
+        if args.intrinsics:
+            if len(args.intrinsics) != 4:
+                raise InputError(f"--intrinsics takes FX,FY,CX,CY; got {len(args.intrinsics)} numbers")
+            intr = PinholeCamera(*args.intrinsics, *fq.source_size).scaled(*fq.size)  # given at source size
+        model = colmap.reconstruct(colmap.confs["default"], m, args.out, intr)
+        result["reconstruction"] = {"ok": model.ok, "reason": model.reason,
+                                    "registered": {r: len(model.poses.get(r, {})) for r in m.frames},
+                                    "frames": {r: len(f) for r, f in m.frames.items()},
+                                    "camera": model.camera.to_dict() if model.camera else None}
+        if not args.json:
+            print(f"reconstruction: {model.reason}; registered " + ", ".join(
+                f"{r} {len(model.poses.get(r, {}))}/{len(f)}" for r, f in m.frames.items()))
+    print(json.dumps(result))
 
 
 def cmd_bench_matching(args) -> None:
@@ -264,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target", type=Path, required=True, help="auxiliary or reference video or image folder")
     p.add_argument("--out", type=Path, required=True, help="output folder (caches are reused on rerun)")
     p.add_argument("--max-side", type=int, default=640, help="working resolution: longest side")
+    p.add_argument("--reconstruct", action="store_true", help="also build the joint COLMAP model (OUT/colmap)")
+    p.add_argument("--intrinsics", type=lambda t: [float(x) for x in t.split(",")], metavar="FX,FY,CX,CY",
+                   help="pinhole intrinsics at the source resolution (OpenCV pixels); else COLMAP estimates them")
     p.add_argument("--json", action="store_true", help="print only the JSON line")
     p.set_defaults(func=cmd_match)
 

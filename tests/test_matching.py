@@ -110,8 +110,11 @@ def test_cli_match_on_real_tum_frames(tmp_path, capsys):
     for k, f in enumerate(frames):
         os.symlink(f, tmp_path / ("even" if k % 2 == 0 else "odd") / f.name)
     assert cli(["-q", "match", "--query", str(tmp_path / "odd"), "--target", str(tmp_path / "even"),
-                "--out", str(tmp_path / "out"), "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["matches"]
+                "--out", str(tmp_path / "out"), "--json", "--reconstruct", "--intrinsics", "535.4,539.2,320.1,247.6"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = result["matches"]
+    rec = result["reconstruction"]
+    assert rec["ok"] and rec["registered"] == rec["frames"]  # every real frame registered
     assert len(rows) == len(frames) // 2
     for r in rows:  # folder positions: odd k is frame 2k+1; even j is frame 2j
         assert r["target_frame"] in (r["query_frame"], r["query_frame"] + 1) and not r["flagged"]
