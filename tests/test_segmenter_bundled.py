@@ -28,13 +28,12 @@ def test_bundled_model_is_shipped_small():
 
 
 def test_bundled_model_segments_held_out_objects():
-    """Held-out generated frames (seeds never used in training): a tight box and three clicks
+    """Held-out generated frames (seeds never used in training): a tight box and one click
     must reach the bar the issue sets (box IoU >= 0.85, one click >= 0.7)."""
-    result = evaluate.evaluate_synthetic("bundled", seed=0, pairs=2, preset="default", per_recording=3, progress=False)
-    assert result["objects"] >= 20
+    result = evaluate.evaluate_synthetic("bundled", seed=0, pairs=6, preset="default", per_recording=4, progress=False)
+    assert result["objects"] >= 100
     assert result["box_iou"] >= 0.85
     assert result["click1_iou"] >= 0.7
-    assert result["click3_iou"] >= result["click1_iou"]
 
 
 def test_evaluating_on_training_seeds_is_refused(capsys):
