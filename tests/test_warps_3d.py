@@ -97,8 +97,9 @@ def test_auto_falls_back_to_homography_when_the_model_failed():
 
 
 def test_reconstruction_of_a_generated_pair_matches_ground_truth(tmp_path):
-    """The bundled example (65-69 frames per recording): one model, rotations within 2° of
-    the truth over the whole sweep."""
+    """The bundled example (65-69 frames per recording): one model with (nearly) every frame,
+    and what the warps use — the rotation between a query frame and its matched frame of another
+    recording — within a fraction of a degree of the truth (median; measured 0.15-0.24°)."""
     from pathlib import Path
 
     pair = Path(__file__).parent.parent / "examples" / "pair_0000"
@@ -109,13 +110,16 @@ def test_reconstruction_of_a_generated_pair_matches_ground_truth(tmp_path):
     assert model.ok, model.reason
     gt = json.loads((pair / "gt" / "cameras.json").read_text())
     for rec in recs:
-        reg = sorted(model.poses[rec])
-        assert len(reg) >= 0.9 * len(m.frames[rec])
-        a = reg[0]
-        for b in reg[1:]:  # rotation relative to the first frame agrees with the truth
-            est = model.poses[rec][b][:3, :3] @ model.poses[rec][a][:3, :3].T
-            true = np.array(gt[rec][b])[:3, :3] @ np.array(gt[rec][a])[:3, :3].T
-            assert np.degrees(np.arccos(np.clip((np.trace(est @ true.T) - 1) / 2, -1, 1))) < 2.0
+        assert len(model.poses[rec]) >= 0.9 * len(m.frames[rec])
+    for target in ("auxiliary", "reference"):
+        errors = []
+        for fm in m.matches[target]:
+            q, t = fm.query, fm.target
+            if model.registered("query", q) and model.registered(target, t):
+                est = model.poses["query"][q][:3, :3] @ model.poses[target][t][:3, :3].T
+                true = np.array(gt["query"][q])[:3, :3] @ np.array(gt[target][t])[:3, :3].T
+                errors.append(np.degrees(np.arccos(np.clip((np.trace(est @ true.T) - 1) / 2, -1, 1))))
+        assert len(errors) >= 0.9 * len(m.matches[target]) and np.median(errors) < 0.5
     reg = sorted(model.poses["query"])
     again = colmap.reconstruct(colmap.confs["default"], m, tmp_path, None)  # reused from the cache
     assert sorted(again.poses["query"]) == reg

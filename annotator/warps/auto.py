@@ -1,10 +1,11 @@
 """Every warp of one object from a target frame into a query frame, and ``auto``: per object and
 frame the most reliable available mode, with the reason.
 
-Rule: a non-planar object (plane-fit residual above 8 % of its extent) whose target and query
-cameras see it from directions more than 15° apart → ``colmap-hull`` (a plane-induced warp of a
-box is wrong there); otherwise the plane through its points → ``colmap-plane``; without 3-D,
-the local homography when reliable, else the global one; else nothing (flagged)."""
+Rule, by parallax (the angle the target and query cameras subtend at the object), measured on
+generated pairs (``annotate eval matching``): up to 3° a homography is as good as exact (local,
+then global first); from 3° to 15° the plane through the object's triangulated points is first;
+beyond 15° 2-D warps break down and the visual hull is first. Without 3-D points on the object
+only the homographies compete. Nothing reliable → no mask (flagged)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from annotator.warps import colmap
 from annotator.warps.colmap import Model3D
 from annotator.warps.homography import Warp, global_warp, local_warp
 
-PLANAR_RESIDUAL = 0.08
+PLANE_MIN_ANGLE_DEG = 3.0
 HULL_MIN_ANGLE_DEG = 15.0
 
 
@@ -27,17 +28,6 @@ class ObjectWarp:
     mask: np.ndarray | None  # the object's mask in the query frame
     reliable: bool
     reason: str
-
-
-def planarity(model: Model3D, ids: np.ndarray) -> float | None:
-    """RMS distance of the object's 3-D points to their best plane over their extent."""
-    if len(ids) < 6:
-        return None
-    pts = model.points[np.unique(ids)]
-    c = pts.mean(0)
-    s = np.linalg.svd(pts - c, compute_uv=False)
-    extent = float(np.sqrt(max(s[0] ** 2 / len(pts), 1e-12)))
-    return float(s[2] / np.sqrt(len(pts))) / extent
 
 
 def _from_warp(w: Warp, t_mask: np.ndarray, size) -> ObjectWarp:
@@ -57,11 +47,10 @@ def object_warps(conf: dict, target_kp, query_kp, matches: np.ndarray, t_frame: 
         mask, why = colmap.hull_mask(conf, model, views, q_frame)
         out["colmap-hull"] = ObjectWarp("colmap-hull", mask, mask is not None, why)
         ids = model.object_points(target, t_frame, target_kp, t_mask) if model.ok else np.zeros(0, int)
-        flat = planarity(model, ids)
         angle = viewing_angle(model, ids, target, t_frame, q_frame)
     else:
-        flat = angle = None
-    out["auto"] = choose(out, flat, angle)
+        angle = None
+    out["auto"] = choose(out, angle)
     return out
 
 
@@ -75,14 +64,16 @@ def viewing_angle(model: Model3D, ids: np.ndarray, target: str, t_frame: int, q_
     return float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
 
 
-def choose(cands: dict[str, ObjectWarp], flatness: float | None, angle: float | None) -> ObjectWarp:
-    order = ["homography-local", "homography-global"]
-    if flatness is not None and angle is not None:
-        why = f"plane residual {flatness:.0%} of the extent, views {angle:.0f}° apart"
-        wide = flatness > PLANAR_RESIDUAL and angle > HULL_MIN_ANGLE_DEG
-        order = (["colmap-hull", "colmap-plane"] if wide else ["colmap-plane", "colmap-hull"]) + order
+def choose(cands: dict[str, ObjectWarp], angle: float | None) -> ObjectWarp:
+    homographies = ["homography-local", "homography-global"]
+    if angle is None:
+        why, order = "no 3-D points on the object", homographies
+    elif angle > HULL_MIN_ANGLE_DEG:
+        why, order = f"views {angle:.0f}° apart", ["colmap-hull", "colmap-plane"] + homographies
+    elif angle > PLANE_MIN_ANGLE_DEG:
+        why, order = f"views {angle:.0f}° apart", ["colmap-plane", "colmap-hull"] + homographies
     else:
-        why = "no 3-D points on the object"
+        why, order = f"views {angle:.1f}° apart", homographies + ["colmap-plane", "colmap-hull"]
     for mode in order:
         c = cands.get(mode)
         if c is not None and c.reliable and c.mask is not None:
