@@ -14,9 +14,10 @@ $(BIN)/annotate: pyproject.toml
 	touch $@
 
 demo: $(BIN)/annotate
-	$(BIN)/annotate ingest examples/pair_0000/query.mp4 --out demo_out
 	$(BIN)/annotate ingest examples/pair_0000/reference.mp4 --out demo_out --keyframes 32
-	$(BIN)/annotate ingest examples/pair_0000/auxiliary.mp4 --out demo_out --stride 2
+	$(BIN)/annotate -q match --query examples/pair_0000/query.mp4 --target examples/pair_0000/auxiliary.mp4 \
+		--out demo_out/match --reconstruct --intrinsics 277.128,277.128,159.5,119.5 > demo_out/match.txt
+	grep -v '^{' demo_out/match.txt
 
 test: $(BIN)/annotate
 	$(BIN)/python -m pytest -q
