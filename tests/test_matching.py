@@ -84,9 +84,10 @@ def test_frame_matching_on_a_generated_pair(clean_pair, tmp_path):
     assert np.mean(correct) >= 0.95
     # cost grows linearly: a bounded number of verifications per query frame
     assert len(m.verifiers["auxiliary"].cache) <= 12 * len(m.frames["query"])
-    # a rerun reuses the feature cache
+    # a rerun reuses the caches: the same matches, without verifying anything again
     again = pipeline.main(pipeline.confs["default"], recs, tmp_path, progress=False)
-    assert np.array_equal(np.asarray(again.features["query"].keypoints_all), np.asarray(m.features["query"].keypoints_all))
+    assert again.matches["auxiliary"] == m.matches["auxiliary"]
+    assert len(again.verifiers["auxiliary"].cache) == 0
 
 
 def test_overlap_ground_truth_is_highest_for_the_same_pose(clean_pair):

@@ -2,15 +2,18 @@
 
     ingest → features (one cache) → vocabulary + global descriptors → frame matches per target
 
-Everything is cached under ``out``; a rerun with the same inputs recomputes nothing but the
-vocabulary-based descriptors (seconds)."""
+Everything is cached under ``out``: a rerun with the same inputs decodes, extracts and matches
+nothing (verified matches of a pair are recomputed only when a warp asks for them)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
+import json
+
 from annotator import ingest
+from annotator.errors import InputError
 from annotator.ingest import FrameSet
 from annotator.matching import features, frames, retrieval
 from annotator.matching.features import FeatureSet
@@ -34,18 +37,24 @@ def main(conf: dict, recordings: dict[str, Path], out: Path, targets=("auxiliary
     fs = {name: ingest.main(conf["ingest"], path, out, name=name, progress=progress) for name, path in recordings.items()}
     sizes = {fs[n].size for n in fs}
     if len(sizes) > 1:
-        from annotator.errors import InputError
-
         raise InputError(f"recordings have different working sizes {sorted(sizes)}; record them with one camera "
                          "setting or resize them to one size")
     feats = {name: features.main(conf["features"], f, out, progress=progress) for name, f in fs.items()}
-    vocab = retrieval.Vocabulary.learn(conf["frames"]["retrieval"], list(feats.values()))
-    g = {name: retrieval.global_descriptors(vocab, f) for name, f in feats.items()}
-    matches, verifiers = {}, {}
+    feature_keys = {name: json.loads((f.root / "index.json").read_text()) for name, f in feats.items()}
+    matches, verifiers, g = {}, {}, None
     for target in targets:
-        ms, ver = frames.match_frames(conf["frames"], feats["query"], feats[target], g["query"], g[target],
-                                      fs["query"].size)
-        frames.save(ms, out / "matches" / f"query_to_{target}.json", {"conf": conf["frames"]})
+        path = out / "matches" / f"query_to_{target}.json"
+        key = {"conf": conf["frames"], "features": [feature_keys["query"], feature_keys[target]]}
+        ms = frames.load(path, key)
+        if ms is None:
+            if g is None:  # one vocabulary over every recording of the job
+                vocab = retrieval.Vocabulary.learn(conf["frames"]["retrieval"], list(feats.values()))
+                g = {name: retrieval.global_descriptors(vocab, f) for name, f in feats.items()}
+            ms, ver = frames.match_frames(conf["frames"], feats["query"], feats[target], g["query"], g[target],
+                                          fs["query"].size)
+            frames.save(ms, path, key)
+        else:
+            ver = frames.PairVerifier(conf["frames"]["match"], feats["query"], feats[target], fs["query"].size)
         matches[target], verifiers[target] = ms, ver
     return MatchedRecordings(fs, feats, matches, verifiers)
 
