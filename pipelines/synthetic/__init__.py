@@ -1,0 +1,1 @@
+"""Pipelines on generated pairs."""

@@ -1,0 +1,73 @@
+"""Warp-and-segment labels for a generated pair, with exact object masks standing in for the
+segmenter: the paper's labelling procedure (appendix "Warp-and-segment label generation") run on
+our matching and warps, so its labels can be scored against the exact ground truth.
+
+    python -m pipelines.synthetic.pipeline --pair examples/pair_0000 --out work/
+
+Appeared objects are taken from the query (as segmenting the query would); disappeared objects
+are taken from the matched auxiliary frames and warped into each query frame with ``auto``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from annotator import score
+from annotator.geometry import PinholeCamera
+from annotator.io.labels import LabelWriter
+from annotator.matching import pipeline as matching
+from annotator.warps import auto, colmap
+
+MIN_PIXELS = 100
+
+
+def _instance(pair: Path, rec: str, i: int) -> np.ndarray:
+    return cv2.imread(str(pair / "gt" / "instance" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+
+
+def main(pair: Path, out: Path) -> dict:
+    meta = json.loads((pair / "meta.json").read_text())
+    recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary")}
+    m = matching.main(matching.confs["default"], recs, out / "work", targets=("auxiliary",), progress=False)
+    model = colmap.reconstruct(colmap.confs["default"], m, out / "work", PinholeCamera.from_dict(meta["camera"]))
+    kinds = {o["id"]: o["change"] for o in meta["objects"] if o["change"]}
+    aux_maps = [_instance(pair, "auxiliary", j) for j in range(len(m.frames["auxiliary"]))]
+    feats_a = m.features["auxiliary"]
+    views = {oid: [("auxiliary", j, feats_a.keypoints(j), mp == oid) for j, mp in enumerate(aux_maps)
+                   if model.registered("auxiliary", j) and (mp == oid).sum() >= MIN_PIXELS]
+             for oid, k in kinds.items() if k == "disappeared"}
+    size = m.frames["query"].size
+    writer = LabelWriter(out / "labels", size, {i: {"kind": k} for i, k in kinds.items()},
+                         source="warp-and-segment with exact masks (pipelines/synthetic)")
+    reasons: dict[str, int] = {}
+    for fm in m.matches["auxiliary"]:
+        query_ids = _instance(pair, "query", fm.query)
+        ids = np.where(np.isin(query_ids, [i for i, k in kinds.items() if k == "appeared"]), query_ids, 0)
+        for oid in views:
+            src = next((j for j in fm.neighbourhood if (aux_maps[j] == oid).sum() >= MIN_PIXELS), None)
+            if fm.flagged or src is None:
+                continue
+            vm = m.verifiers["auxiliary"](fm.query, src)
+            w = auto.object_warps(colmap.confs["default"], feats_a.keypoints(src), m.features["query"].keypoints(fm.query),
+                                  vm.matches[:, ::-1], src, aux_maps[src] == oid, fm.query, size, model, "auxiliary",
+                                  views[oid])["auto"]
+            reasons[w.reason.split(":")[0]] = reasons.get(w.reason.split(":")[0], 0) + 1
+            if w.mask is not None:
+                ids[w.mask & (ids == 0)] = oid
+        writer.add(fm.query, ids)
+    writer.close()
+    result = score.main(pair, out / "labels")
+    return {"f1": result["overall"]["f1"], "iou": result["overall"]["iou"], "warps_used": reasons}
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pair", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    print(json.dumps(main(args.pair, args.out)))
