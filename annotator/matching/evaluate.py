@@ -12,12 +12,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from annotator.geometry import PinholeCamera
 from annotator.matching import groundtruth, pipeline
+from annotator.matching.groundtruth import instance_map
 from annotator.metrics import iou
 from annotator.warps import auto, colmap
 
@@ -25,9 +25,6 @@ MODES = ("homography-global", "homography-local", "colmap-plane", "colmap-hull",
 
 MIN_PIXELS = 100
 
-
-def _instance(pair: Path, rec: str, i: int) -> np.ndarray:
-    return cv2.imread(str(pair / "gt" / "instance" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
 
 
 def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
@@ -49,7 +46,7 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
         nbh = groundtruth.neighbourhoods(groundtruth.overlap_matrix(pair, "query", target))
         out["match"][target] = {"correct": [fm.target in n for fm, n in zip(matches, nbh)],
                                 "flagged": [fm.flagged for fm in matches]}
-        inst = {r: [_instance(pair, r, j) for j in range(len(m.frames[r]))] for r in ("auxiliary", "reference")}
+        inst = {r: [instance_map(pair, r, j) for j in range(len(m.frames[r]))] for r in ("auxiliary", "reference")}
         inst_t = inst[target]
         kps_t = m.features[target]
         ious = {mode: {"planar": [], "non_planar": []} for mode in MODES}
@@ -57,7 +54,7 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
         for fm in matches:
             if fm.flagged:
                 continue
-            gt_q = _instance(pair, "query_auxiliary_state", fm.query)
+            gt_q = instance_map(pair, "query_auxiliary_state", fm.query)
             for oid in warpable[target]:
                 q_mask = gt_q == oid
                 if q_mask.sum() < MIN_PIXELS:

@@ -19,6 +19,11 @@ from annotator.geometry import PinholeCamera, backproject_depth
 NEIGHBOURHOOD_FRACTION = 0.8
 
 
+def instance_map(pair: Path, rec: str, i: int) -> np.ndarray:
+    """A generated pair's exact instance ids of frame i of recording ``rec``."""
+    return cv2.imread(str(pair / "gt" / "instance" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+
+
 def _depth(pair: Path, rec: str, i: int) -> np.ndarray:
     d = cv2.imread(str(pair / "gt" / "depth" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
     return d.astype(np.float32) / 1000.0

@@ -14,20 +14,17 @@ import argparse
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from annotator import score
 from annotator.geometry import PinholeCamera
 from annotator.io.labels import LabelWriter
 from annotator.matching import pipeline as matching
+from annotator.matching.groundtruth import instance_map
 from annotator.warps import auto, colmap
 
 MIN_PIXELS = 100
 
-
-def _instance(pair: Path, rec: str, i: int) -> np.ndarray:
-    return cv2.imread(str(pair / "gt" / "instance" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
 
 
 def main(pair: Path, out: Path) -> dict:
@@ -36,7 +33,7 @@ def main(pair: Path, out: Path) -> dict:
     m = matching.main(matching.confs["default"], recs, out / "work", targets=("auxiliary",), progress=False)
     model = colmap.reconstruct(colmap.confs["default"], m, out / "work", PinholeCamera.from_dict(meta["camera"]))
     kinds = {o["id"]: o["change"] for o in meta["objects"] if o["change"]}
-    aux_maps = [_instance(pair, "auxiliary", j) for j in range(len(m.frames["auxiliary"]))]
+    aux_maps = [instance_map(pair, "auxiliary", j) for j in range(len(m.frames["auxiliary"]))]
     feats_a = m.features["auxiliary"]
     views = {oid: [("auxiliary", j, feats_a.keypoints(j), mp == oid) for j, mp in enumerate(aux_maps)
                    if model.registered("auxiliary", j) and (mp == oid).sum() >= MIN_PIXELS]
@@ -46,7 +43,7 @@ def main(pair: Path, out: Path) -> dict:
                          source="warp-and-segment with exact masks (pipelines/synthetic)")
     reasons: dict[str, int] = {}
     for fm in m.matches["auxiliary"]:
-        query_ids = _instance(pair, "query", fm.query)
+        query_ids = instance_map(pair, "query", fm.query)
         ids = np.where(np.isin(query_ids, [i for i, k in kinds.items() if k == "appeared"]), query_ids, 0)
         for oid in views:
             src = next((j for j in fm.neighbourhood if (aux_maps[j] == oid).sum() >= MIN_PIXELS), None)
