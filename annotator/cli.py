@@ -149,15 +149,88 @@ def cmd_eval_matching(args) -> None:
 
 
 def cmd_score(args) -> None:
+    import tempfile
+
     from annotator import score
 
-    result = score.main(args.labels, args.pred, resolution=args.resolution or None, flag_threshold=args.flag_threshold)
+    with tempfile.TemporaryDirectory() as tmp:
+        pred = args.pred
+        if pred is None:
+            if not (args.model and args.ref and args.query):
+                raise InputError("give --pred DIR, or --model with --ref and --query to predict first")
+            from vscd_model import predict
+
+            pred = args.out or Path(tmp) / "pred"
+            predict.main(dict(predict.confs["default"], keyframes=args.keyframes), args.ref, args.query, pred,
+                         args.model, progress=not args.quiet)
+        elif args.model or args.ref or args.query:
+            raise InputError("--pred scores existing predictions; drop --model/--ref/--query (or drop --pred)")
+        result = score.main(args.labels, pred, resolution=args.resolution or None, flag_threshold=args.flag_threshold)
     if not args.json:
         print(score.table(result))
     if not args.frames:
         for r in result["pairs"]:
             r.pop("frame_scores")
     print(json.dumps(result))
+
+
+def cmd_predict(args) -> None:
+    from vscd_model import predict
+
+    conf = dict(predict.confs["default"], keyframes=args.keyframes, threshold=args.threshold)
+    res = predict.main(conf, args.ref, args.query, args.out, args.model, all_frames=args.all_frames,
+                       progress=not args.quiet)
+    frames = res["frames"]
+    changed = sum(f["changed_share"] > 0 for f in frames)
+    print(f"{len(frames)} query frames predicted ({len(set(res['query_keyframes']))} keyframes), "
+          f"{changed} with change; wrote {args.out}/masks, {args.out}/prob, {args.out}/predictions.json")
+    print(json.dumps({"out": str(args.out), "frames": len(frames), "frames_with_change": changed,
+                      "query_keyframes": res["query_keyframes"], "reference_keyframes": res["reference_keyframes"]}))
+
+
+def cmd_train_model(args) -> None:
+    from vscd_model import train
+
+    conf = train.confs[args.conf]
+    if args.encoder == "sam_vit_b":
+        if not args.sam_checkpoint:
+            raise InputError("--encoder sam_vit_b needs --sam-checkpoint PATH (sam_vit_b_01ec64.pth)")
+        enc = {"name": "sam_vit_b", "checkpoint": str(args.sam_checkpoint.resolve()), "input_size": args.input_size or 1024}
+        conf = dict(conf, model=dict(conf["model"], encoder=enc))
+    info = train.main(conf, args.out, args.cache, progress=not args.quiet)
+    print(f"trained in {info['train_seconds']:.0f} s (+{info['data_seconds']:.0f} s data); best validation F1 "
+          f"{info['best_val_f1']:.3f}; wrote {args.out}/weights.pt, {args.out}/model.json")
+
+
+def cmd_eval_model(args) -> None:
+    import tempfile
+
+    from vscd_model import evaluate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        result = evaluate.main(args.model, args.preset, args.seed, args.pairs, args.work or Path(tmp), args.cache,
+                               args.keyframes, progress=not args.quiet)
+    if not args.json:
+        print(evaluate.table(result))
+    print(json.dumps(result))
+
+
+def cmd_bench_model(args) -> None:
+    import tempfile
+
+    from annotator.synth import generate
+    from vscd_model import benchmark
+
+    with tempfile.TemporaryDirectory() as tmp:
+        (pair,) = generate.main(generate.make_conf(args.preset), args.work or Path(tmp), pairs=1, seed=args.seed,
+                                progress=not args.quiet)
+        res = benchmark.main(args.model, pair / "reference.mp4", pair / "query.mp4", args.keyframes, args.repeats,
+                             args.threads)
+    print(f"{args.keyframes} keyframes per video at {res['frame_size'][0]}x{res['frame_size'][1]}, "
+          f"{res['threads']} threads: prediction {res['predict_median_s']:.2f} s (first call "
+          f"{res['predict_first_s']:.2f} s), keyframe decoding {res['decode_s']:.2f} s, peak memory "
+          f"{res['peak_rss_mb'] / 1024:.2f} GB")
+    print(json.dumps(res))
 
 
 def cmd_match(args) -> None:
@@ -268,12 +341,29 @@ def build_parser() -> argparse.ArgumentParser:
                                    "false-alarm rate on empty-label frames, flagged-frame hit rate; per pair, "
                                    "overall, and stratified by video length and number of changes when known.")
     p.add_argument("--labels", type=Path, required=True, help="a label folder, a generated pair, or a folder of them")
-    p.add_argument("--pred", type=Path, required=True, help="the prediction folder (or a folder of them, named as the pairs)")
+    p.add_argument("--pred", type=Path, help="the prediction folder (or a folder of them, named as the pairs)")
+    p.add_argument("--model", help="predict first with this VSCDNet ('bundled' or a model folder); needs --ref, --query")
+    p.add_argument("--ref", type=Path, help="reference video or image folder (with --model)")
+    p.add_argument("--query", type=Path, help="query video or image folder (with --model)")
+    p.add_argument("--keyframes", type=int, default=32, help="keyframes per video (with --model)")
+    p.add_argument("--out", type=Path, help="keep the predictions made with --model here")
     p.add_argument("--resolution", type=int, default=1024, help="score at RxR as the paper does (0 = native)")
     p.add_argument("--flag-threshold", type=float, default=0.005, help="a frame is flagged when this share of it is predicted changed")
     p.add_argument("--frames", action="store_true", help="include per-frame scores in the JSON")
     p.add_argument("--json", action="store_true", help="print only the JSON line")
     p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("predict", help="predict change masks for the query keyframes with VSCDNet",
+                       description="Writes OUT/prob/<frame>.png, OUT/masks/<frame>.png and OUT/predictions.json "
+                                   "for every query keyframe (and every query frame with --all-frames).")
+    p.add_argument("--ref", type=Path, required=True, help="reference video or image folder")
+    p.add_argument("--query", type=Path, required=True, help="query video or image folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (replaced when complete)")
+    p.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
+    p.add_argument("--keyframes", type=int, default=32, help="keyframes per video, linspace(0, L-1, T).round()")
+    p.add_argument("--threshold", type=float, default=0.5, help="mask = probability >= threshold")
+    p.add_argument("--all-frames", action="store_true", help="also predict every other query frame from its nearest keyframe")
+    p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("match", help="match every query frame to a frame of another recording",
                        description="Retrieval + geometric verification + temporal consistency; writes "
@@ -296,6 +386,15 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cache", type=Path, default=Path(".cache/segmenter"), help="rendered training frames")
     t.set_defaults(func=cmd_train_segmenter)
 
+    t = tsub.add_parser("model", help="train VSCDNet on generated pairs (train/validation seeds)")
+    t.add_argument("--out", type=Path, required=True, help="folder for weights.pt and model.json")
+    t.add_argument("--conf", choices=["bundled", "smoke"], default="bundled", help="training settings")
+    t.add_argument("--cache", type=Path, default=Path(".cache/vscd"), help="generated and packed training pairs")
+    t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small", help="frame encoder")
+    t.add_argument("--sam-checkpoint", type=Path, help="sam_vit_b_01ec64.pth (with --encoder sam_vit_b; kept frozen)")
+    t.add_argument("--input-size", type=int, help="input resolution of the SAM encoder (default 1024)")
+    t.set_defaults(func=cmd_train_model)
+
     p = sub.add_parser("eval", help="measure a component against exact ground truth")
     esub = p.add_subparsers(dest="eval", required=True, metavar="WHAT")
     e = esub.add_parser("segmenter", help="box / click IoU and latency on held-out generated frames")
@@ -317,6 +416,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print only the JSON line")
     e.set_defaults(func=cmd_eval_matching)
 
+    e = esub.add_parser("model", help="VSCDNet, its ablations and the image baseline on held-out generated pairs")
+    e.add_argument("--pairs", type=int, default=6)
+    e.add_argument("--seed", type=int, default=0, help="generator seed of the test pairs (not a training seed)")
+    e.add_argument("--preset", choices=["default", "hard"], default="default")
+    e.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
+    e.add_argument("--keyframes", type=int, default=32)
+    e.add_argument("--work", type=Path, help="keep test pairs and predictions here (reruns reuse the pairs)")
+    e.add_argument("--cache", type=Path, default=Path(".cache/vscd"), help="validation pairs (baseline tuning)")
+    e.add_argument("--json", action="store_true", help="print only the JSON line")
+    e.set_defaults(func=cmd_eval_model)
+
     p = sub.add_parser("bench", help="benchmarks that print figures")
     bsub = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
     b = bsub.add_parser("synth", help="generation time per pair (run under 'taskset -c 0' for one core)")
@@ -329,6 +439,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")
     b.set_defaults(func=cmd_bench_matching)
+    b = bsub.add_parser("model", help="VSCDNet prediction time and peak memory for T keyframes per video")
+    b.add_argument("--model", default="bundled")
+    b.add_argument("--keyframes", type=int, default=32)
+    b.add_argument("--preset", choices=["default", "hard"], default="default", help="the generated pair to predict")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--threads", type=int, default=2)
+    b.add_argument("--work", type=Path, help="keep the generated pair here")
+    b.set_defaults(func=cmd_bench_model)
     return parser
 
 

@@ -1,0 +1,186 @@
+"""VSCDNet around the model: training data, training, loading, `annotate predict`, `annotate score
+--model`, the image baseline, and the held-out check of `annotate eval model`."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from annotator.cli import main as cli
+from annotator.errors import InputError
+from annotator.io.labels import LabelSet
+from vscd_model import data, train
+from vscd_model.baseline import ImageDifferenceBaseline
+from vscd_model.build import load_model
+from vscd_model.evaluate import check_held_out
+from vscd_model.predict import read_keyframes
+
+
+@pytest.fixture(scope="module")
+def smoke_model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vscd_smoke")
+    info = train.main(train.confs["smoke"], root / "model", root / "cache", progress=False)
+    return root / "model", info
+
+
+def test_smoke_training_keeps_the_best_validation_checkpoint(smoke_model):
+    folder, info = smoke_model
+    assert info["best_val_f1"] == max(h["val_f1"] for h in info["history"])
+    assert {s["seed"] for s in info["splits"].values()} == {data.SPLITS["train-default"][0], data.SPLITS["val-default"][0]}
+    model, card = load_model(folder)
+    assert card["model"]["encoder"]["input_size"] == 64
+    assert not model.training
+
+
+def test_load_model_rejects_what_it_cannot_use(smoke_model, tmp_path):
+    folder, _ = smoke_model
+    with pytest.raises(InputError, match="not a VSCDNet model folder"):
+        load_model(tmp_path)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "weights.pt").write_bytes((folder / "weights.pt").read_bytes())
+    card = json.loads((folder / "model.json").read_text())
+    card["model"]["encoder"]["embed_dim"] = 48
+    (bad / "model.json").write_text(json.dumps(card))
+    with pytest.raises(InputError, match="do not fit"):
+        load_model(bad)
+
+
+def test_predict_writes_keyframes_then_every_frame(smoke_model, video_pair, tmp_path):
+    folder, _ = smoke_model
+    ref, query = video_pair / "reference.mp4", video_pair / "query.mp4"
+    out = tmp_path / "pred"
+    assert cli(["-q", "predict", "--ref", str(ref), "--query", str(query), "--out", str(out), "--model", str(folder),
+                "--keyframes", "8"]) == 0
+    summary = json.loads((out / "predictions.json").read_text())
+    n_query = json.loads((video_pair / "meta.json").read_text())["recordings"]["query"]["frames"]
+    keys = np.linspace(0, n_query - 1, 8).round().astype(int).tolist()
+    assert summary["query_keyframes"] == keys
+    assert sorted(int(p.stem) for p in (out / "masks").glob("*.png")) == sorted(set(keys))
+    import cv2
+
+    for f in keys:
+        prob = cv2.imread(str(out / "prob" / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
+        mask = cv2.imread(str(out / "masks" / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert prob.shape == mask.shape == (240, 320)
+        assert np.array_equal(mask > 0, prob >= 128) or abs(int((mask > 0).sum()) - int((prob >= 128).sum())) < 50
+    for row in summary["frames"]:
+        assert row["best_reference_frame"] in summary["reference_keyframes"]
+        assert row["best_reference_frame"] in row["reference_candidates"] or row["reference_candidates"]
+    assert cli(["-q", "predict", "--ref", str(ref), "--query", str(query), "--out", str(out), "--model", str(folder),
+                "--keyframes", "8", "--all-frames"]) == 0
+    summary = json.loads((out / "predictions.json").read_text())
+    assert [r["frame"] for r in summary["frames"]] == list(range(n_query))
+    for r in summary["frames"]:
+        if not r["keyframe"]:
+            assert r["from_keyframe"] == min(keys, key=lambda k: abs(k - r["frame"]))
+    assert len(list((out / "masks").glob("*.png"))) == n_query
+
+
+def test_score_with_a_model_equals_scoring_its_predictions(smoke_model, video_pair, tmp_path, capsys):
+    folder, _ = smoke_model
+    args = ["--ref", str(video_pair / "reference.mp4"), "--query", str(video_pair / "query.mp4")]
+    assert cli(["-q", "predict", *args, "--out", str(tmp_path / "p"), "--model", str(folder), "--keyframes", "6"]) == 0
+    capsys.readouterr()
+    assert cli(["-q", "score", "--labels", str(video_pair), "--pred", str(tmp_path / "p"), "--json"]) == 0
+    from_pred = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert cli(["-q", "score", "--labels", str(video_pair), "--model", str(folder), *args, "--keyframes", "6",
+                "--json"]) == 0
+    from_model = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert from_model["overall"] == from_pred["overall"]
+    assert from_model["pairs"][0]["frames"] == 6
+
+
+def test_predict_bad_input_is_one_line_and_keeps_existing_output(smoke_model, video_pair, tmp_path, capsys):
+    folder, _ = smoke_model
+    out = tmp_path / "kept"
+    out.mkdir()
+    (out / "note.txt").write_text("earlier results")
+    rc = cli(["-q", "predict", "--ref", str(tmp_path / "missing.mp4"), "--query", str(video_pair / "query.mp4"),
+              "--out", str(out), "--model", str(folder)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "missing.mp4" in err
+    assert (out / "note.txt").read_text() == "earlier results"
+    rc = cli(["-q", "predict", "--ref", str(video_pair / "reference.mp4"), "--query", str(video_pair / "query.mp4"),
+              "--out", str(out), "--model", str(tmp_path)])
+    assert rc == 2 and "not a VSCDNet model folder" in capsys.readouterr().err
+    rc = cli(["-q", "score", "--labels", str(video_pair), "--model", str(folder)])
+    assert rc == 2 and "--ref" in capsys.readouterr().err
+
+
+def test_sampler_keeps_frames_masks_and_overlap_together(monkeypatch):
+    monkeypatch.setattr(data, "_photometric", lambda rng, frames: frames)
+    nq, nr, S = 40, 50, 8
+    query = np.zeros((nq, S, S, 3), np.uint8)
+    query[:, :, : S // 2, 0] = np.arange(nq)[:, None, None]  # left half carries the frame index
+    masks = np.zeros((nq, S, S), np.float32)
+    masks[:, :, : S // 2] = 1
+    ref = np.zeros((nr, S, S, 3), np.uint8)
+    ref[..., 1] = np.arange(nr)[:, None, None]
+    overlap = np.arange(nq)[:, None] * 1000.0 + np.arange(nr)[None]
+    sampler = data.KeyframeSampler([data.PackedPair("p", ref, query, masks, overlap)], 5, 7, seed=0)
+    flips = reversals = 0
+    for _ in range(40):
+        s = sampler.sample()
+        flipped = s.masks[0, 0, -1] == 1
+        flips += flipped
+        qi = s.query[:, 0, -1 if flipped else 0, 0].astype(int)
+        ri = s.ref[:, 0, 0, 1].astype(int)
+        assert np.array_equal(s.overlap, qi[:, None] * 1000.0 + ri[None])
+        assert np.all(s.masks[:, :, (S // 2 if flipped else 0):(S if flipped else S // 2)] == 1)
+        step = np.diff(qi)
+        assert np.all(step > 0) or np.all(step < 0)
+        reversals += step[0] < 0
+        assert np.all(np.diff(ri) * np.sign(step[0]) >= 0)
+        assert (qi.max() - qi.min()) >= 0.33 * (nq - 1) * 0.6
+    assert 5 < flips < 35 and 5 < reversals < 35
+
+
+def test_keyframe_sample_is_the_paper_rule():
+    p = data.PackedPair("p", np.zeros((10, 4, 4, 3), np.uint8), np.zeros((7, 4, 4, 3), np.uint8),
+                        np.zeros((7, 4, 4), np.float32), np.arange(70.0).reshape(7, 10))
+    s = data.keyframe_sample(p, 32)
+    qi = np.linspace(0, 6, 32).round().astype(int)
+    ri = np.linspace(0, 9, 32).round().astype(int)
+    assert np.array_equal(s.overlap, qi[:, None] * 10.0 + ri[None])
+
+
+def test_baseline_ignores_lighting_and_finds_a_pasted_object(video_pair):
+    _, frames = read_keyframes(video_pair / "reference.mp4", 4)
+    base = ImageDifferenceBaseline()
+    same = base.predict(frames, frames)
+    assert all(not f.mask.any() for f in same)
+    darker = [np.clip(f.astype(np.float32) * 0.7 + 10, 0, 255).astype(np.uint8) for f in frames]
+    assert all(f.mask.mean() < 0.01 for f in base.predict(frames, darker))
+    rng = np.random.default_rng(0)
+    pasted = [f.copy() for f in frames]
+    patch = np.zeros((60, 60), bool)
+    patch[:, :] = True
+    for f in pasted:
+        f[100:160, 130:190] = rng.integers(0, 255, (60, 60, 3), dtype=np.uint8)
+    truth = np.zeros((240, 320), bool)
+    truth[100:160, 130:190] = True
+    for f in base.predict(frames, pasted):
+        inter, union = (f.mask & truth).sum(), (f.mask | truth).sum()
+        assert inter / union > 0.6
+
+
+def test_evaluation_refuses_the_models_own_seeds(smoke_model):
+    folder, _ = smoke_model
+    with pytest.raises(InputError, match="val-default split"):
+        check_held_out(folder, data.SPLITS["val-default"][0])
+    check_held_out(folder, 0)
+
+
+def test_training_losses_are_zero_only_for_the_truth():
+    target = torch.zeros(2, 1, 8, 8)
+    target[0, :, 2:5, 2:5] = 1
+    perfect = (target * 2 - 1) * 30
+    assert train.mask_loss(perfect, target) < 1e-3
+    assert train.mask_loss(-perfect, target) > 1.0
+    overlap = torch.tensor([[0.0, 0.5, 0.5], [0.0, 0.0, 0.0]])
+    good = torch.tensor([[1e-6, 0.5, 0.5], [1 / 3, 1 / 3, 1 / 3]])
+    bad = torch.tensor([[0.98, 0.01, 0.01], [1 / 3, 1 / 3, 1 / 3]])
+    assert train.alignment_loss(good, overlap) < train.alignment_loss(bad, overlap)
+    assert abs(float(train.alignment_loss(good, overlap)) - np.log(2)) < 1e-3  # the row without overlap is skipped

@@ -1,0 +1,68 @@
+"""Build VSCDNet from a model folder (``model.json`` + ``weights.pt``) or from settings.
+
+``model.json`` names the encoder (``small`` with its sizes, or ``sam_vit_b`` with the path of
+the official checkpoint) and the head settings; ``weights.pt`` holds every trained tensor (a
+frozen SAM encoder's weights are read from its own checkpoint, not copied)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from annotator.errors import InputError
+from vscd_model.modeling.sam_encoder import SamViTEncoder
+from vscd_model.modeling.small_encoder import SmallConvEncoder
+from vscd_model.modeling.vscdnet import HeadConf, Switches, VSCDNet
+
+BUNDLED_DIR = Path(__file__).parent / "bundled"
+WEIGHTS, CARD = "weights.pt", "model.json"
+
+
+def build_encoder(spec: dict) -> torch.nn.Module:
+    if spec["name"] == "small":
+        return SmallConvEncoder(spec["embed_dim"], tuple(spec["widths"]), spec["input_size"])
+    if spec["name"] == "sam_vit_b":
+        return SamViTEncoder.from_checkpoint(spec["checkpoint"], spec.get("input_size", 1024))
+    raise InputError(f"unknown encoder {spec['name']!r}; choose 'small' or 'sam_vit_b'")
+
+
+def build_model(model_conf: dict, switches: Switches = Switches()) -> VSCDNet:
+    return VSCDNet(build_encoder(model_conf["encoder"]), HeadConf.from_dict(model_conf.get("heads", {})), switches)
+
+
+def trainable_state(model: VSCDNet) -> dict:
+    frozen = getattr(model.encoder, "frozen", False)
+    return {k: v for k, v in model.state_dict().items() if not (frozen and k.startswith("encoder."))}
+
+
+def model_dir(spec: str | Path) -> Path:
+    return BUNDLED_DIR if str(spec) == "bundled" else Path(spec)
+
+
+def load_model(spec: str | Path = "bundled", switches: Switches = Switches()) -> tuple[VSCDNet, dict]:
+    """The model in eval mode and its model.json."""
+    root = model_dir(spec)
+    card, weights = root / CARD, root / WEIGHTS
+    if not card.is_file() or not weights.is_file():
+        raise InputError(f"{root}: not a VSCDNet model folder (needs {CARD} and {WEIGHTS}); pass 'bundled' or "
+                         "a folder written by 'annotate train model'")
+    try:
+        info = json.loads(card.read_text())
+        model = build_model(info["model"], switches)
+    except (ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{card}: malformed model description ({e})") from None
+    try:
+        state = torch.load(weights, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise InputError(f"{weights}: not a readable weights file ({type(e).__name__}); retrain or re-copy it") from None
+    expected = trainable_state(model)
+    missing = sorted(set(expected) - set(state))
+    wrong = sorted(k for k in set(expected) & set(state) if state[k].shape != expected[k].shape)
+    unexpected = sorted(set(state) - set(expected))
+    if missing or wrong or unexpected:
+        raise InputError(f"{weights}: tensors do not fit {card} (missing {missing[:2]}, wrong shapes {wrong[:2]}, "
+                         f"unexpected {unexpected[:2]}); use the model.json it was trained with")
+    model.load_state_dict(state, strict=False)
+    return model.eval(), info

@@ -1,0 +1,118 @@
+"""``annotate eval model``: VSCDNet, its ablations and the image-based baseline on held-out
+generated test pairs, in one harness, scored by ``annotate score`` (the paper's frame-wise F1).
+
+Every method sees the same keyframes (the paper's rule, 32 per video). Ablations switch modules
+off at inference on the same weights (they are not retrained). The baseline's threshold is
+tuned on the validation split of the same preset, as the model's checkpoint was chosen there.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from annotator import score
+from annotator.errors import InputError
+from annotator.io.atomic import write_image, write_json
+from annotator.io.labels import LabelSet, frame_name
+from annotator.synth import generate
+from vscd_model import data
+from vscd_model.baseline import ImageDifferenceBaseline
+from vscd_model.build import CARD, load_model, model_dir
+from vscd_model.predict import predict_pair, read_keyframes
+from vscd_model.predictor import VSCDPredictor
+from vscd_model.modeling.vscdnet import Switches
+from vscd_model.train import frame_f1
+
+ABLATIONS = {
+    "VSCDNet": Switches(),
+    "top-1 reference only": Switches(top1_only=True),
+    "no C_f": Switches(frame_confidence=False),
+    "no C_sp": Switches(patch_confidence=False),
+    "no alignment token": Switches(alignment_token=False),
+}
+BASELINE = "image baseline (top-1 + homography + difference)"
+THRESHOLDS = (0.6, 0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
+
+
+def check_held_out(model: str | Path, seed: int) -> None:
+    """Refuse the seeds of the model's training and validation splits."""
+    card = model_dir(model) / CARD
+    if card.is_file():
+        for name, split in json.loads(card.read_text()).get("splits", {}).items():
+            if split["seed"] == seed:
+                raise InputError(f"seed {seed} is the model's {name} split; evaluate on another seed")
+
+
+def _write_masks(root: Path, frames: list[int], masks) -> None:
+    for f, m in zip(frames, masks):
+        write_image(root / "masks" / f"{frame_name(f)}.png", m.astype(np.uint8) * 255)
+
+
+def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool = True) -> dict:
+    """The baseline threshold with the best mean frame-wise F1 on validation pairs (cached)."""
+    cache = work / "baseline_threshold.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    base = ImageDifferenceBaseline()
+    f1 = {t: [] for t in THRESHOLDS}
+    for pair in tqdm(pairs, desc="tune baseline", disable=not progress):
+        labels = LabelSet.open(pair / "gt")
+        _, rf = read_keyframes(pair / "reference.mp4", keyframes)
+        qi, qf = read_keyframes(pair / "query.mp4", keyframes, labels.frames)
+        frames = base.predict(rf, qf)
+        for t in THRESHOLDS:
+            f1[t].append(np.mean([frame_f1(base.threshold(fr.score, t), labels.mask(q)) for fr, q in zip(frames, qi)]))
+    means = {t: float(np.mean(v)) for t, v in f1.items()}
+    best = max(means, key=means.get)
+    result = {"threshold": best, "val_f1": means, "val_pairs": [str(p) for p in pairs]}
+    write_json(cache, result)
+    return result
+
+
+def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cache: Path, keyframes: int = 32,
+         progress: bool = True) -> dict:
+    check_held_out(model, seed)
+    test = generate.main(generate.make_conf(preset), work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed,
+                         progress=progress)
+    val = data.generate_split(f"val-{preset}", 2 if preset == "hard" else 4, cache, progress=progress)
+    tuned = tune_baseline(val, keyframes, work / f"val-{preset}", progress)
+    pred_root = work / "pred" / f"{preset}-{seed}"
+    net, _ = load_model(model)
+    predictor = VSCDPredictor(net)
+    base = ImageDifferenceBaseline({"threshold": tuned["threshold"]})
+    names = {name: f"m{i}" for i, name in enumerate([*ABLATIONS, BASELINE])}
+    for pair in tqdm(test, desc=f"eval {preset}", disable=not progress):
+        labels = LabelSet.open(pair / "gt")
+        for name, switches in ABLATIONS.items():
+            net.switches = switches
+            pred = predict_pair(predictor, pair / "reference.mp4", pair / "query.mp4", keyframes, labels.frames,
+                                progress=False)
+            _write_masks(pred_root / names[name] / pair.name, pred.query_frames, pred.probs >= 0.5)
+        _, rf = read_keyframes(pair / "reference.mp4", keyframes)
+        qi, qf = read_keyframes(pair / "query.mp4", keyframes, labels.frames)
+        _write_masks(pred_root / names[BASELINE] / pair.name, qi, [f.mask for f in base.predict(rf, qf)])
+    net.switches = Switches()
+    pairs_root = test[0].parent
+    methods = {}
+    for name, key in names.items():
+        res = score.main(pairs_root, pred_root / key)
+        methods[name] = dict(res["overall"], per_pair_f1=[round(r["f1"], 4) for r in res["pairs"]], strata=res["strata"])
+    best_base = methods[BASELINE]["f1"]
+    return {"preset": preset, "seed": seed, "pairs": len(test), "keyframes": keyframes, "model": str(model),
+            "baseline_threshold": tuned["threshold"], "methods": methods, "best_baseline": BASELINE,
+            "f1_ratio_to_best_baseline": methods["VSCDNet"]["f1"] / max(best_base, 1e-9)}
+
+
+def table(result: dict) -> str:
+    lines = [f"{result['pairs']} test pairs ({result['preset']}, seed {result['seed']}), {result['keyframes']} keyframes",
+             f"{'method':52s} {'F1':>6s} {'IoU':>6s} {'prec':>6s} {'rec':>6s} {'FA':>6s}"]
+    fmt = lambda v: f"{v:6.3f}" if v is not None else "     -"  # noqa: E731
+    for name, m in result["methods"].items():
+        lines.append(f"{name:52s} {fmt(m['f1'])} {fmt(m['iou'])} {fmt(m['precision'])} {fmt(m['recall'])} "
+                     f"{fmt(m['false_alarm_rate'])}")
+    lines.append(f"VSCDNet / best baseline F1: {result['f1_ratio_to_best_baseline']:.2f}x")
+    return "\n".join(lines)

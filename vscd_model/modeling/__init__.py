@@ -1,0 +1,1 @@
+"""VSCDNet's components, one file each; nothing here reads or writes files."""

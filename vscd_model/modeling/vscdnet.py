@@ -1,0 +1,113 @@
+"""VSCDNet: query-centric multi-reference change detection between two keyframe sequences.
+
+Stage 1 matches query keyframes to reference keyframes (``FrameAlignment``) and builds each
+query keyframe's candidate set S_t (``candidates``); stage 2 warps every candidate's patch tokens
+onto the query by local soft-argmax correspondence and computes a change feature; stage 3 fuses
+the candidates' features weighted by C_f · C_sp and decodes once per query keyframe with the
+query RGB injected. Ablation switches live in ``Switches``; they change inference, not weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from vscd_model.modeling.candidates import CandidateConf, candidate_sets
+from vscd_model.modeling.change_head import ChangeHead
+from vscd_model.modeling.correspondence import local_correlation, patch_confidence, soft_argmax_warp
+from vscd_model.modeling.decoder import QueryGuidedDecoder
+from vscd_model.modeling.frame_alignment import FrameAlignment
+
+
+@dataclass(frozen=True)
+class Switches:
+    """The paper's module ablations."""
+
+    alignment_token: bool = True
+    frame_confidence: bool = True   # C_f in the fusion weights
+    patch_confidence: bool = True   # C_sp in the fusion weights
+    top1_only: bool = False         # S_t = {ŝ(t)}
+
+
+@dataclass(frozen=True)
+class HeadConf:
+    heads: int = 8
+    frame_temperature: float = 0.5
+    window: int = 5
+    patch_temperature: float = 1.0
+    c_peak: float = 1.0
+    c_entropy: float = 1.0
+    fusion_eps: float = 1e-6
+    change_reduced: int = 32
+    change_channels: int = 64
+    candidates: CandidateConf = field(default_factory=CandidateConf)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HeadConf":
+        d = dict(d)
+        d["candidates"] = CandidateConf(**d.get("candidates", {}))
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class VSCDOutput:
+    logits: torch.Tensor           # (T_q, 1, S, S) change logits at the input resolution
+    alignment: torch.Tensor        # A, (T_q, T_r)
+    matching: torch.Tensor         # P_frame, (T_q, T_r)
+    candidates: list[list[int]]    # S_t, anchor first
+
+
+def fuse(features: torch.Tensor, weight: torch.Tensor, query_index: torch.Tensor, n: int, eps: float) -> torch.Tensor:
+    """F_t = Σ_s w_ts F_ts / (Σ_s w_ts + ε) over the candidates of each query frame t."""
+    num = torch.zeros(n, *features.shape[1:], device=features.device).index_add(0, query_index, weight * features)
+    den = torch.zeros(n, *weight.shape[1:], device=features.device).index_add(0, query_index, weight)
+    return num / (den + eps)
+
+
+class VSCDNet(nn.Module):
+    def __init__(self, encoder: nn.Module, conf: HeadConf = HeadConf(), switches: Switches = Switches()):
+        super().__init__()
+        self.encoder, self.conf, self.switches = encoder, conf, switches
+        dim = encoder.embed_dim
+        self.alignment = FrameAlignment(dim, conf.heads, conf.frame_temperature)
+        self.change_head = ChangeHead(dim, conf.change_reduced, conf.change_channels)
+        self.decoder = QueryGuidedDecoder(conf.change_channels, encoder.stride)
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(T, 3, S, S) normalised frames → (T, D, S/p, S/p) patch tokens."""
+        return self.encoder(images)
+
+    def match(self, tokens_query: torch.Tensor, tokens_ref: torch.Tensor):
+        """Stage 1: A, P_frame and the candidate sets."""
+        self.alignment.use_token = self.switches.alignment_token
+        A, P = self.alignment(self.alignment.descriptors(tokens_query), self.alignment.descriptors(tokens_ref))
+        cconf = dataclasses.replace(self.conf.candidates, top1_only=self.switches.top1_only)
+        return A, P, candidate_sets(P, A, cconf)
+
+    def change_logits(self, tokens_query: torch.Tensor, tokens_ref: torch.Tensor, query_images: torch.Tensor,
+                      candidates: list[list[int]], matching: torch.Tensor) -> torch.Tensor:
+        """Stages 2-3 for query frames i (tokens_query[i], candidates[i], matching[i])."""
+        c = self.conf
+        qi = torch.tensor([i for i, cand in enumerate(candidates) for _ in cand], device=tokens_query.device)
+        si = torch.tensor([s for cand in candidates for s in cand], device=tokens_query.device)
+        eq, er = tokens_query[qi], tokens_ref[si]
+        P_patch = local_correlation(eq, er, c.window, c.patch_temperature)
+        er_warped, _ = soft_argmax_warp(er, P_patch, c.window)
+        features = self.change_head(eq, er_warped).float()
+        weight = torch.ones(len(qi), 1, *features.shape[-2:], device=features.device)
+        if self.switches.patch_confidence:
+            weight = weight * patch_confidence(P_patch, c.c_peak, c.c_entropy)
+        if self.switches.frame_confidence:
+            weight = weight * matching[qi, si].float()[:, None, None, None]
+        return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), query_images)
+
+    def forward(self, ref_images: torch.Tensor, query_images: torch.Tensor) -> VSCDOutput:
+        tr, tq = self.encode(ref_images), self.encode(query_images)
+        A, P, cands = self.match(tq, tr)
+        return VSCDOutput(self.change_logits(tq, tr, query_images, cands, P), A, P, cands)

@@ -1,0 +1,96 @@
+"""Stage: predict change masks for a reference/query pair of recordings (``annotate predict``).
+
+Writes ``OUT/prob/<frame>.png`` (probability × 255), ``OUT/masks/<frame>.png`` (0/255; the
+layout ``annotate score --pred`` reads) for every query keyframe, and ``OUT/predictions.json``
+(keyframes, best-matched reference frame, candidates, changed share per frame). With
+``all_frames`` every other query frame is predicted from its nearest query keyframe's
+candidates. The folder is written under a temporary name and renamed when complete."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from annotator.errors import InputError
+from annotator.ingest import keyframe_indices
+from annotator.io.atomic import atomic_dir, write_image, write_json
+from annotator.io.labels import frame_name
+from annotator.io.recording import open_recording
+from vscd_model.build import load_model
+from vscd_model.predictor import VSCDPredictor
+
+confs = {"default": {"keyframes": 32, "threshold": 0.5, "chunk": 8, "all_frames_batch": 16}}
+
+
+@dataclass
+class PairPrediction:
+    query_frames: list[int]
+    ref_frames: list[int]
+    probs: np.ndarray   # (len(query_frames), H, W)
+    best_ref: list[int]
+    candidates: list[list[int]]
+
+
+def read_keyframes(path: Path, count: int, frames: list[int] | None = None) -> tuple[list[int], list[np.ndarray]]:
+    """Keyframe indices (the paper's rule over ``frames`` or all frames) and their images."""
+    rec = open_recording(path)
+    pool = frames if frames is not None else list(range(rec.num_frames))
+    if not pool:
+        raise InputError(f"{path}: has no frames to predict")
+    idx = [pool[i] for i in keyframe_indices(len(pool), count)]
+    images = dict(rec.frames(sorted(set(idx))))
+    return idx, [images[i] for i in idx]
+
+
+def predict_pair(predictor: VSCDPredictor, ref: Path, query: Path, keyframes: int,
+                 query_pool: list[int] | None = None, progress: bool = True) -> PairPrediction:
+    ref_idx, ref_frames = read_keyframes(ref, keyframes)
+    q_idx, q_frames = read_keyframes(query, keyframes, query_pool)
+    with tqdm(total=3 * len(q_idx), desc=f"predict {Path(query).name}", disable=not progress, leave=False) as bar:
+        pred = predictor.predict(ref_frames, q_frames, bar)
+    best = [ref_idx[int(s)] for s in pred.matching.argmax(1)]
+    cands = [[ref_idx[s] for s in c] for c in pred.candidates]
+    return PairPrediction(q_idx, ref_idx, pred.probs, best, cands)
+
+
+def _write_frame(out: Path, frame: int, prob: np.ndarray, threshold: float) -> float:
+    write_image(out / "prob" / f"{frame_name(frame)}.png", np.round(prob * 255).astype(np.uint8))
+    mask = prob >= threshold
+    write_image(out / "masks" / f"{frame_name(frame)}.png", mask.astype(np.uint8) * 255)
+    return float(mask.mean())
+
+
+def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bundled", all_frames: bool = False,
+         progress: bool = True) -> dict:
+    net, info = load_model(model)
+    predictor = VSCDPredictor(net, conf["chunk"])
+    pred = predict_pair(predictor, Path(ref), Path(query), conf["keyframes"], progress=progress)
+    rows = {}
+    with atomic_dir(Path(out)) as tmp:
+        (tmp / "prob").mkdir()
+        (tmp / "masks").mkdir()
+        for f, p, b, c in zip(pred.query_frames, pred.probs, pred.best_ref, pred.candidates):
+            rows[f] = {"frame": f, "keyframe": True, "changed_share": _write_frame(tmp, f, p, conf["threshold"]),
+                       "best_reference_frame": b, "reference_candidates": c}
+        if all_frames:
+            rec = open_recording(Path(query))
+            keys = np.array(pred.query_frames)
+            others = [f for f in range(rec.num_frames) if f not in rows]
+            batch = conf["all_frames_batch"]
+            for i in tqdm(range(0, len(others), batch), desc="other query frames", disable=not progress):
+                chunk = others[i:i + batch]
+                images = dict(rec.frames(chunk))
+                nearest = [int(np.abs(keys - f).argmin()) for f in chunk]
+                probs = predictor.predict_from_keyframes([images[f] for f in chunk], nearest)
+                for f, k, p in zip(chunk, nearest, probs):
+                    rows[f] = {"frame": f, "keyframe": False, "from_keyframe": int(keys[k]),
+                               "changed_share": _write_frame(tmp, f, p, conf["threshold"])}
+        summary = {"model": str(model), "model_card": info.get("model"), "reference": str(ref), "query": str(query),
+                   "keyframes": conf["keyframes"], "threshold": conf["threshold"],
+                   "reference_keyframes": pred.ref_frames, "query_keyframes": pred.query_frames,
+                   "frames": [rows[f] for f in sorted(rows)]}
+        write_json(tmp / "predictions.json", summary)
+    return summary

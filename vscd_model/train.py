@@ -1,0 +1,134 @@
+"""Train VSCDNet on generated pairs (``annotate train model``).
+
+Train / validation splits are disjoint generator seeds (``data.SPLITS``); the checkpoint is
+chosen on validation F1 (the paper's protocol: 32 keyframes, sigmoid ≥ 0.5), never on test.
+Loss: BCE-with-logits + soft Dice per query keyframe, plus (our addition, weight
+``align_weight``; 0 gives the paper's loss) the cross-entropy of P_frame against the exact view
+overlap, which teaches a from-scratch encoder to match frames. AdamW, gradient clipping 1.0.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from annotator.io.atomic import write_json
+from vscd_model import data, transforms
+from vscd_model.build import CARD, WEIGHTS, build_model, trainable_state
+
+SMALL_ENCODER = {"name": "small", "embed_dim": 64, "widths": [16, 32, 64], "input_size": 192}
+
+confs = {
+    "bundled": {
+        "model": {"encoder": SMALL_ENCODER, "heads": {}},
+        "pairs": {"train-default": 48, "train-hard": 4, "val-default": 8, "val-hard": 2},
+        "query_frames": 6, "ref_frames": 12, "iters": 1500, "lr": 1e-3, "weight_decay": 0.01,
+        "align_weight": 0.5, "val_every": 250, "val_keyframes": 32, "seed": 0, "threads": 2,
+    },
+    "smoke": {
+        "model": {"encoder": dict(SMALL_ENCODER, input_size=64), "heads": {}},
+        "pairs": {"train-default": 1, "val-default": 1}, "synth": {"frames": [8, 10], "size": [96, 72]},
+        "query_frames": 3, "ref_frames": 4, "iters": 4, "lr": 1e-3, "weight_decay": 0.01,
+        "align_weight": 0.5, "val_every": 2, "val_keyframes": 4, "seed": 0, "threads": 2,
+    },
+}
+
+
+def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """BCE-with-logits + soft Dice, per frame, averaged over frames."""
+    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((1, 2, 3))
+    prob = torch.sigmoid(logits)
+    dice = 1 - (2 * (prob * target).sum((1, 2, 3)) + 1) / (prob.sum((1, 2, 3)) + target.sum((1, 2, 3)) + 1)
+    return (bce + dice).mean()
+
+
+def alignment_loss(matching: torch.Tensor, overlap: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of P_frame rows against the normalised overlap (rows with no overlap skipped)."""
+    total = overlap.sum(1)
+    keep = total > 1e-3
+    if not keep.any():
+        return matching.sum() * 0
+    target = overlap[keep] / total[keep, None]
+    return -(target * torch.log(matching[keep].clamp_min(1e-8))).sum(1).mean()
+
+
+def frame_f1(prob: np.ndarray, target: np.ndarray) -> float:
+    """The paper's frame-wise F1 for one frame (binary at 0.5)."""
+    p, t = prob >= 0.5, target >= 0.5
+    tp, fp, fn = (p & t).sum(), (p & ~t).sum(), (~p & t).sum()
+    return float((2 * tp + 1e-6) / (2 * tp + fp + fn + 1e-6))
+
+
+@torch.inference_mode()
+def validate(model, pairs: list[data.PackedPair], keyframes: int) -> float:
+    model.eval()
+    scores = []
+    for p in pairs:
+        s = data.keyframe_sample(p, keyframes)
+        prob = torch.sigmoid(model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query)).logits)[:, 0].numpy()
+        scores.append(np.mean([frame_f1(a, b) for a, b in zip(prob, s.masks)]))
+    return float(np.mean(scores))
+
+
+def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
+    torch.manual_seed(conf["seed"])
+    torch.set_num_threads(conf["threads"])
+    size = conf["model"]["encoder"]["input_size"]
+    t0 = time.perf_counter()
+    splits = {name: data.pack_all(data.generate_split(name, n, cache, conf.get("synth"), progress), size, cache, progress)
+              for name, n in conf["pairs"].items()}
+    train = [p for name, ps in splits.items() if name.startswith("train") for p in ps]
+    val = [p for name, ps in splits.items() if name.startswith("val") for p in ps]
+    data_s = time.perf_counter() - t0
+    sampler = data.KeyframeSampler(train, conf["query_frames"], conf["ref_frames"], conf["seed"])
+    model = build_model(conf["model"])
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf["lr"], total_steps=conf["iters"], pct_start=0.05)
+    best, best_state, history = -1.0, None, []
+    t1 = time.perf_counter()
+    bar = tqdm(range(1, conf["iters"] + 1), desc="train VSCDNet", disable=not progress)
+    for it in bar:
+        model.train()
+        s = sampler.sample()
+        out = model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query))
+        seg = mask_loss(out.logits, torch.from_numpy(s.masks)[:, None])
+        align = alignment_loss(out.matching, torch.from_numpy(s.overlap))
+        loss = seg + conf["align_weight"] * align
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        bar.set_postfix(mask=f"{seg.item():.3f}", align=f"{align.item():.3f}")
+        if it % conf["val_every"] == 0 or it == conf["iters"]:
+            f1 = validate(model, val, conf["val_keyframes"])
+            history.append({"iter": it, "val_f1": round(f1, 4), "mask_loss": round(seg.item(), 4)})
+            if progress:
+                tqdm.write(f"iter {it}: validation F1 {f1:.4f}")
+            if f1 > best:
+                best, best_state = f1, copy.deepcopy(trainable_state(model))
+    train_s = time.perf_counter() - t1
+    info = {
+        "model": conf["model"], "keyframes": conf["val_keyframes"], "threshold": 0.5,
+        "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
+                   for name, n in conf["pairs"].items()},
+        "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight", "seed")},
+        "best_val_f1": round(best, 4), "history": history,
+        "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
+        "parameters": sum(p.numel() for p in model.parameters()),
+    }
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / (WEIGHTS + ".tmp")
+    torch.save(best_state, tmp)
+    tmp.replace(out_dir / WEIGHTS)
+    write_json(out_dir / CARD, info)
+    return info
