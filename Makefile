@@ -18,12 +18,16 @@ demo: $(BIN)/annotate
 	$(BIN)/annotate -q match --query examples/pair_0000/query.mp4 --target examples/pair_0000/auxiliary.mp4 \
 		--out demo_out/match --reconstruct --intrinsics 277.128,277.128,159.5,119.5 > demo_out/match.txt
 	grep -v '^{' demo_out/match.txt
+	$(BIN)/annotate -q predict --ref examples/pair_0000/reference.mp4 --query examples/pair_0000/query.mp4 \
+		--out demo_out/predict --keyframes 32 | grep -v '^{'
+	$(BIN)/annotate -q score --labels examples/pair_0000 --pred demo_out/predict | grep -v '^{'
 
 test: $(BIN)/annotate
 	$(BIN)/python -m pytest -q
 
 bench: $(BIN)/annotate
 	taskset -c 0 $(BIN)/annotate bench synth --pairs 3
+	$(BIN)/annotate -q bench model --keyframes 32
 
 # Regenerates the committed example (deterministic for the seed).
 example: $(BIN)/annotate

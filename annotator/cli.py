@@ -177,7 +177,7 @@ def cmd_score(args) -> None:
 def cmd_predict(args) -> None:
     from vscd_model import predict
 
-    conf = dict(predict.confs["default"], keyframes=args.keyframes, threshold=args.threshold)
+    conf = dict(predict.confs["default"], keyframes=args.keyframes, threshold=args.threshold, min_area=args.min_area)
     res = predict.main(conf, args.ref, args.query, args.out, args.model, all_frames=args.all_frames,
                        progress=not args.quiet)
     frames = res["frames"]
@@ -361,7 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (replaced when complete)")
     p.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
     p.add_argument("--keyframes", type=int, default=32, help="keyframes per video, linspace(0, L-1, T).round()")
-    p.add_argument("--threshold", type=float, default=0.5, help="mask = probability >= threshold")
+    p.add_argument("--threshold", type=float, help="mask = probability >= threshold (default: the model's, from validation)")
+    p.add_argument("--min-area", type=float, help="drop regions smaller than this share of the frame (default: the model's)")
     p.add_argument("--all-frames", action="store_true", help="also predict every other query frame from its nearest keyframe")
     p.set_defaults(func=cmd_predict)
 

@@ -10,7 +10,7 @@ from annotator.errors import InputError
 from vscd_model.modeling.candidates import CandidateConf, candidate_sets, matched_segments
 from vscd_model.modeling.correspondence import local_correlation, patch_confidence, soft_argmax_warp
 from vscd_model.modeling.small_encoder import SmallConvEncoder
-from vscd_model.modeling.vscdnet import Switches, VSCDNet, fuse
+from vscd_model.modeling.vscdnet import HeadConf, Switches, VSCDNet, fuse
 
 
 def test_segments_follow_near_diagonal_progress_and_cover_every_frame():
@@ -97,7 +97,7 @@ def test_fusion_is_the_confidence_weighted_mean_per_query_frame():
 @pytest.fixture(scope="module")
 def tiny_net():
     torch.manual_seed(0)
-    return VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64))
+    return VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64), HeadConf(coarse_levels=1))
 
 
 def test_forward_shapes_and_gradients_reach_every_module(tiny_net):
@@ -181,3 +181,19 @@ def test_sam_vit_b_loads_from_the_official_checkpoint_layout(tmp_path):
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="not a readable PyTorch checkpoint"):
         SamViTEncoder.from_checkpoint(tmp_path / "junk.pth")
+
+
+def test_coarse_to_fine_reaches_beyond_the_window():
+    from vscd_model.modeling.correspondence import coarse_displacement, expected_displacement, warp
+
+    g = torch.Generator().manual_seed(1)
+    base = torch.nn.functional.interpolate(torch.randn(1, 64, 8, 8, generator=g), size=(32, 32), mode="bilinear",
+                                           align_corners=False) * 6  # smooth features: matchable when pooled
+    fr = base
+    fq = torch.roll(fr, shifts=(0, -5), dims=(2, 3))  # fq(x) = fr(x + 5): beyond a 5x5 window (reach 2)
+    single = expected_displacement(local_correlation(fq, fr, 5), 5)
+    start = coarse_displacement(fq, fr, 5, 1, 1.0)
+    total = start + expected_displacement(local_correlation(fq, warp(fr, start), 5), 5)
+    inner = (0, 0, slice(8, 24), slice(6, 20))
+    assert float(single[inner].mean()) <= 2.0 + 1e-4
+    assert abs(float(total[inner].median()) - 5.0) < 0.5

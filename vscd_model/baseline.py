@@ -18,6 +18,7 @@ import numpy as np
 from annotator.matching import features, match, retrieval
 from annotator.matching.features import FeatureSet
 from annotator.warps.homography import global_warp, warp_image, warp_mask
+from vscd_model.postprocess import remove_small_regions
 
 confs = {"default": {"window": 9, "texture_std": 6.0, "threshold": 1.0, "min_area": 0.002, "open_px": 5,
                      "residual_sigmas": 6.0}}
@@ -95,12 +96,9 @@ class ImageDifferenceBaseline:
             out.append(BaselineFrame(self.threshold(score, conf["threshold"]), score, s, warp.reason))
         return out
 
-    def threshold(self, score: np.ndarray, threshold: float) -> np.ndarray:
+    def threshold(self, score: np.ndarray, threshold: float, min_area: float | None = None) -> np.ndarray:
         conf = self.conf
         mask = (score > threshold).astype(np.uint8)
         k = np.ones((conf["open_px"], conf["open_px"]), np.uint8)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        keep = np.zeros(n, bool)
-        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= conf["min_area"] * mask.size
-        return keep[lab]
+        min_area = conf["min_area"] if min_area is None else min_area
+        return remove_small_regions(cv2.morphologyEx(mask, cv2.MORPH_OPEN, k), min_area)

@@ -3,7 +3,8 @@ generated test pairs, in one harness, scored by ``annotate score`` (the paper's 
 
 Every method sees the same keyframes (the paper's rule, 32 per video). Ablations switch modules
 off at inference on the same weights (they are not retrained). The baseline's threshold is
-tuned on the validation split of the same preset, as the model's checkpoint was chosen there.
+and minimum region size are tuned on the validation split of the same preset, on the grid the
+model's own calibration used.
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ from annotator.synth import generate
 from vscd_model import data
 from vscd_model.baseline import ImageDifferenceBaseline
 from vscd_model.build import CARD, load_model, model_dir
+from vscd_model.modeling.vscdnet import Switches
+from vscd_model.postprocess import binarize
 from vscd_model.predict import predict_pair, read_keyframes
 from vscd_model.predictor import VSCDPredictor
-from vscd_model.modeling.vscdnet import Switches
-from vscd_model.train import frame_f1
+from vscd_model.train import MIN_AREAS, frame_f1
 
 ABLATIONS = {
     "VSCDNet": Switches(),
@@ -53,22 +55,25 @@ def _write_masks(root: Path, frames: list[int], masks) -> None:
 
 
 def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool = True) -> dict:
-    """The baseline threshold with the best mean frame-wise F1 on validation pairs (cached)."""
-    cache = work / "baseline_threshold.json"
+    """The baseline threshold and minimum region size with the best mean frame-wise F1 on
+    validation pairs (the grid the model's calibration uses; cached)."""
+    cache = work / "baseline_calibration.json"
     if cache.is_file():
         return json.loads(cache.read_text())
     base = ImageDifferenceBaseline()
-    f1 = {t: [] for t in THRESHOLDS}
+    grid = [(t, a) for t in THRESHOLDS for a in MIN_AREAS]
+    f1 = {g: [] for g in grid}
     for pair in tqdm(pairs, desc="tune baseline", disable=not progress):
         labels = LabelSet.open(pair / "gt")
         _, rf = read_keyframes(pair / "reference.mp4", keyframes)
         qi, qf = read_keyframes(pair / "query.mp4", keyframes, labels.frames)
         frames = base.predict(rf, qf)
-        for t in THRESHOLDS:
-            f1[t].append(np.mean([frame_f1(base.threshold(fr.score, t), labels.mask(q)) for fr, q in zip(frames, qi)]))
-    means = {t: float(np.mean(v)) for t, v in f1.items()}
-    best = max(means, key=means.get)
-    result = {"threshold": best, "val_f1": means, "val_pairs": [str(p) for p in pairs]}
+        for t, a in grid:
+            f1[(t, a)].append(np.mean([frame_f1(base.threshold(fr.score, t, a), labels.mask(q))
+                                       for fr, q in zip(frames, qi)]))
+    means = {g: float(np.mean(v)) for g, v in f1.items()}
+    (t, a) = max(means, key=means.get)
+    result = {"threshold": t, "min_area": a, "val_f1": means[(t, a)], "val_pairs": [str(p) for p in pairs]}
     write_json(cache, result)
     return result
 
@@ -81,9 +86,10 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
     val = data.generate_split(f"val-{preset}", 2 if preset == "hard" else 4, cache, progress=progress)
     tuned = tune_baseline(val, keyframes, work / f"val-{preset}", progress)
     pred_root = work / "pred" / f"{preset}-{seed}"
-    net, _ = load_model(model)
+    net, info = load_model(model)
+    calibration = {"threshold": info.get("threshold", 0.5), "min_area": info.get("min_area", 0.0)}
     predictor = VSCDPredictor(net)
-    base = ImageDifferenceBaseline({"threshold": tuned["threshold"]})
+    base = ImageDifferenceBaseline({"threshold": tuned["threshold"], "min_area": tuned["min_area"]})
     names = {name: f"m{i}" for i, name in enumerate([*ABLATIONS, BASELINE])}
     for pair in tqdm(test, desc=f"eval {preset}", disable=not progress):
         labels = LabelSet.open(pair / "gt")
@@ -91,7 +97,8 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
             net.switches = switches
             pred = predict_pair(predictor, pair / "reference.mp4", pair / "query.mp4", keyframes, labels.frames,
                                 progress=False)
-            _write_masks(pred_root / names[name] / pair.name, pred.query_frames, pred.probs >= 0.5)
+            _write_masks(pred_root / names[name] / pair.name, pred.query_frames,
+                         [binarize(p, calibration["threshold"], calibration["min_area"]) for p in pred.probs])
         _, rf = read_keyframes(pair / "reference.mp4", keyframes)
         qi, qf = read_keyframes(pair / "query.mp4", keyframes, labels.frames)
         _write_masks(pred_root / names[BASELINE] / pair.name, qi, [f.mask for f in base.predict(rf, qf)])
@@ -103,7 +110,8 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
         methods[name] = dict(res["overall"], per_pair_f1=[round(r["f1"], 4) for r in res["pairs"]], strata=res["strata"])
     best_base = methods[BASELINE]["f1"]
     return {"preset": preset, "seed": seed, "pairs": len(test), "keyframes": keyframes, "model": str(model),
-            "baseline_threshold": tuned["threshold"], "methods": methods, "best_baseline": BASELINE,
+            "model_calibration": calibration,
+            "baseline_calibration": {"threshold": tuned["threshold"], "min_area": tuned["min_area"]}, "methods": methods, "best_baseline": BASELINE,
             "f1_ratio_to_best_baseline": methods["VSCDNet"]["f1"] / max(best_base, 1e-9)}
 
 

@@ -1,7 +1,8 @@
 """Stage: predict change masks for a reference/query pair of recordings (``annotate predict``).
 
-Writes ``OUT/prob/<frame>.png`` (probability × 255), ``OUT/masks/<frame>.png`` (0/255; the
-layout ``annotate score --pred`` reads) for every query keyframe, and ``OUT/predictions.json``
+Writes ``OUT/prob/<frame>.png`` (probability × 255), ``OUT/masks/<frame>.png`` (0/255: the
+probability thresholded, regions under the minimum size dropped, both as chosen on validation
+and stored in model.json; the layout ``annotate score --pred`` reads) for every query keyframe, and ``OUT/predictions.json``
 (keyframes, best-matched reference frame, candidates, changed share per frame). With
 ``all_frames`` every other query frame is predicted from its nearest query keyframe's
 candidates. The folder is written under a temporary name and renamed when complete."""
@@ -20,9 +21,11 @@ from annotator.io.atomic import atomic_dir, write_image, write_json
 from annotator.io.labels import frame_name
 from annotator.io.recording import open_recording
 from vscd_model.build import load_model
+from vscd_model.postprocess import binarize
 from vscd_model.predictor import VSCDPredictor
 
-confs = {"default": {"keyframes": 32, "threshold": 0.5, "chunk": 8, "all_frames_batch": 16}}
+confs = {"default": {"keyframes": 32, "threshold": None, "min_area": None, "chunk": 8, "all_frames_batch": 16}}
+# threshold / min_area None: the model's own, chosen on validation (model.json)
 
 
 @dataclass
@@ -56,9 +59,9 @@ def predict_pair(predictor: VSCDPredictor, ref: Path, query: Path, keyframes: in
     return PairPrediction(q_idx, ref_idx, pred.probs, best, cands)
 
 
-def _write_frame(out: Path, frame: int, prob: np.ndarray, threshold: float) -> float:
+def _write_frame(out: Path, frame: int, prob: np.ndarray, threshold: float, min_area: float) -> float:
     write_image(out / "prob" / f"{frame_name(frame)}.png", np.round(prob * 255).astype(np.uint8))
-    mask = prob >= threshold
+    mask = binarize(prob, threshold, min_area)
     write_image(out / "masks" / f"{frame_name(frame)}.png", mask.astype(np.uint8) * 255)
     return float(mask.mean())
 
@@ -66,6 +69,8 @@ def _write_frame(out: Path, frame: int, prob: np.ndarray, threshold: float) -> f
 def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bundled", all_frames: bool = False,
          progress: bool = True) -> dict:
     net, info = load_model(model)
+    threshold = conf["threshold"] if conf["threshold"] is not None else info.get("threshold", 0.5)
+    min_area = conf["min_area"] if conf["min_area"] is not None else info.get("min_area", 0.0)
     predictor = VSCDPredictor(net, conf["chunk"])
     pred = predict_pair(predictor, Path(ref), Path(query), conf["keyframes"], progress=progress)
     rows = {}
@@ -73,7 +78,7 @@ def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bun
         (tmp / "prob").mkdir()
         (tmp / "masks").mkdir()
         for f, p, b, c in zip(pred.query_frames, pred.probs, pred.best_ref, pred.candidates):
-            rows[f] = {"frame": f, "keyframe": True, "changed_share": _write_frame(tmp, f, p, conf["threshold"]),
+            rows[f] = {"frame": f, "keyframe": True, "changed_share": _write_frame(tmp, f, p, threshold, min_area),
                        "best_reference_frame": b, "reference_candidates": c}
         if all_frames:
             rec = open_recording(Path(query))
@@ -87,9 +92,9 @@ def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bun
                 probs = predictor.predict_from_keyframes([images[f] for f in chunk], nearest)
                 for f, k, p in zip(chunk, nearest, probs):
                     rows[f] = {"frame": f, "keyframe": False, "from_keyframe": int(keys[k]),
-                               "changed_share": _write_frame(tmp, f, p, conf["threshold"])}
+                               "changed_share": _write_frame(tmp, f, p, threshold, min_area)}
         summary = {"model": str(model), "model_card": info.get("model"), "reference": str(ref), "query": str(query),
-                   "keyframes": conf["keyframes"], "threshold": conf["threshold"],
+                   "keyframes": conf["keyframes"], "threshold": threshold, "min_area": min_area,
                    "reference_keyframes": pred.ref_frames, "query_keyframes": pred.query_frames,
                    "frames": [rows[f] for f in sorted(rows)]}
         write_json(tmp / "predictions.json", summary)

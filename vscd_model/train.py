@@ -1,7 +1,8 @@
 """Train VSCDNet on generated pairs (``annotate train model``).
 
-Train / validation splits are disjoint generator seeds (``data.SPLITS``); the checkpoint is
-chosen on validation F1 (the paper's protocol: 32 keyframes, sigmoid ≥ 0.5), never on test.
+Train / validation splits are disjoint generator seeds (``data.SPLITS``); the checkpoint, its
+mask threshold and minimum region size are chosen on validation F1 (the paper's protocol, 32
+keyframes), never on test.
 Loss: BCE-with-logits + soft Dice per query keyframe, plus (our addition, weight
 ``align_weight``; 0 gives the paper's loss) the cross-entropy of P_frame against the exact view
 overlap, which teaches a from-scratch encoder to match frames. AdamW, gradient clipping 1.0.
@@ -22,15 +23,16 @@ from tqdm import tqdm
 from annotator.io.atomic import write_json
 from vscd_model import data, transforms
 from vscd_model.build import CARD, WEIGHTS, build_model, trainable_state
+from vscd_model.postprocess import binarize
 
 SMALL_ENCODER = {"name": "small", "embed_dim": 64, "widths": [16, 32, 64], "input_size": 192}
 
 confs = {
     "bundled": {
-        "model": {"encoder": SMALL_ENCODER, "heads": {}},
+        "model": {"encoder": SMALL_ENCODER, "heads": {"coarse_levels": 1}},
         "pairs": {"train-default": 48, "train-hard": 4, "val-default": 8, "val-hard": 2},
-        "query_frames": 6, "ref_frames": 12, "iters": 1500, "lr": 1e-3, "weight_decay": 0.01,
-        "align_weight": 0.5, "val_every": 250, "val_keyframes": 32, "seed": 0, "threads": 2,
+        "query_frames": 6, "ref_frames": 12, "iters": 3000, "lr": 1e-3, "weight_decay": 0.01,
+        "align_weight": 0.5, "val_every": 300, "val_keyframes": 32, "seed": 0, "threads": 2,
     },
     "smoke": {
         "model": {"encoder": dict(SMALL_ENCODER, input_size=64), "heads": {}},
@@ -59,22 +61,35 @@ def alignment_loss(matching: torch.Tensor, overlap: torch.Tensor) -> torch.Tenso
     return -(target * torch.log(matching[keep].clamp_min(1e-8))).sum(1).mean()
 
 
-def frame_f1(prob: np.ndarray, target: np.ndarray) -> float:
-    """The paper's frame-wise F1 for one frame (binary at 0.5)."""
-    p, t = prob >= 0.5, target >= 0.5
+THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+MIN_AREAS = (0.0, 0.001, 0.002, 0.004, 0.008)
+
+
+def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
+    """The paper's frame-wise F1 of one binary prediction against a (coverage or binary) target."""
+    p, t = pred.astype(bool), target >= 0.5
     tp, fp, fn = (p & t).sum(), (p & ~t).sum(), (~p & t).sum()
     return float((2 * tp + 1e-6) / (2 * tp + fp + fn + 1e-6))
 
 
 @torch.inference_mode()
-def validate(model, pairs: list[data.PackedPair], keyframes: int) -> float:
+def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
+    """Validation F1 (mean over frames, then pairs) at sigmoid ≥ 0.5 and at the best threshold /
+    minimum region size of the grid (the calibration shipped with the model)."""
     model.eval()
-    scores = []
+    runs = []
     for p in pairs:
         s = data.keyframe_sample(p, keyframes)
         prob = torch.sigmoid(model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query)).logits)[:, 0].numpy()
-        scores.append(np.mean([frame_f1(a, b) for a, b in zip(prob, s.masks)]))
-    return float(np.mean(scores))
+        runs.append((prob, s.masks))
+
+    def f1(threshold, min_area):
+        return float(np.mean([np.mean([frame_f1(binarize(a, threshold, min_area), b) for a, b in zip(prob, masks)])
+                              for prob, masks in runs]))
+
+    grid = {(t, a): f1(t, a) for t in THRESHOLDS for a in MIN_AREAS}
+    (t, a), best = max(grid.items(), key=lambda kv: kv[1])
+    return {"f1_at_0.5": grid[(0.5, 0.0)], "f1": best, "threshold": t, "min_area": a}
 
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
@@ -92,7 +107,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf["lr"], total_steps=conf["iters"], pct_start=0.05)
-    best, best_state, history = -1.0, None, []
+    best, best_state, calibration, history = -1.0, None, None, []
     t1 = time.perf_counter()
     bar = tqdm(range(1, conf["iters"] + 1), desc="train VSCDNet", disable=not progress)
     for it in bar:
@@ -109,15 +124,18 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
         sched.step()
         bar.set_postfix(mask=f"{seg.item():.3f}", align=f"{align.item():.3f}")
         if it % conf["val_every"] == 0 or it == conf["iters"]:
-            f1 = validate(model, val, conf["val_keyframes"])
-            history.append({"iter": it, "val_f1": round(f1, 4), "mask_loss": round(seg.item(), 4)})
+            v = validate(model, val, conf["val_keyframes"])
+            history.append({"iter": it, "val_f1": round(v["f1"], 4), "val_f1_at_0.5": round(v["f1_at_0.5"], 4),
+                            "threshold": v["threshold"], "min_area": v["min_area"], "mask_loss": round(seg.item(), 4)})
             if progress:
-                tqdm.write(f"iter {it}: validation F1 {f1:.4f}")
-            if f1 > best:
-                best, best_state = f1, copy.deepcopy(trainable_state(model))
+                tqdm.write(f"iter {it}: validation F1 {v['f1']:.4f} (threshold {v['threshold']}, min region "
+                           f"{v['min_area']:.1%}); {v['f1_at_0.5']:.4f} at 0.5")
+            if v["f1"] > best:
+                best, best_state, calibration = v["f1"], copy.deepcopy(trainable_state(model)), v
     train_s = time.perf_counter() - t1
     info = {
-        "model": conf["model"], "keyframes": conf["val_keyframes"], "threshold": 0.5,
+        "model": conf["model"], "keyframes": conf["val_keyframes"],
+        "threshold": calibration["threshold"], "min_area": calibration["min_area"],
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
                    for name, n in conf["pairs"].items()},
         "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight", "seed")},

@@ -37,18 +37,42 @@ def local_correlation(fq: torch.Tensor, fr: torch.Tensor, k: int, temperature: f
     return torch.softmax(logits, dim=1)
 
 
-def soft_argmax_warp(fr: torch.Tensor, P: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reference features bilinearly sampled at x + E[δ]; returns (warped, displacement (N, 2, h, w))."""
+def expected_displacement(P: torch.Tensor, k: int) -> torch.Tensor:
+    """Soft-argmax: Σ_i P_i δ_i, (N, 2, h, w) in token units (dx, dy)."""
+    return torch.einsum("nkhw,kc->nchw", P, window_offsets(k, P.device).to(P.dtype))
+
+
+def warp(fr: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+    """Bilinearly sample fr at x + disp (zeros outside the grid)."""
     N, _, h, w = fr.shape
-    offsets = window_offsets(k, fr.device).to(P.dtype)
-    disp = torch.einsum("nkhw,kc->nchw", P, offsets)
-    ys, xs = torch.meshgrid(torch.arange(h, device=fr.device, dtype=P.dtype),
-                            torch.arange(w, device=fr.device, dtype=P.dtype), indexing="ij")
+    ys, xs = torch.meshgrid(torch.arange(h, device=fr.device, dtype=disp.dtype),
+                            torch.arange(w, device=fr.device, dtype=disp.dtype), indexing="ij")
     gx = (xs + disp[:, 0]) / max(w - 1, 1) * 2 - 1
     gy = (ys + disp[:, 1]) / max(h - 1, 1) * 2 - 1
     grid = torch.stack([gx, gy], -1)
-    warped = F.grid_sample(fr.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    return warped.to(fr.dtype), disp
+    warped = F.grid_sample(fr.float(), grid.float(), mode="bilinear", padding_mode="zeros", align_corners=True)
+    return warped.to(fr.dtype)
+
+
+def soft_argmax_warp(fr: torch.Tensor, P: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reference features bilinearly sampled at x + E[δ]; returns (warped, displacement (N, 2, h, w))."""
+    disp = expected_displacement(P, k)
+    return warp(fr, disp), disp
+
+
+def coarse_displacement(fq: torch.Tensor, fr: torch.Tensor, k: int, levels: int, temperature: float) -> torch.Tensor:
+    """An initial displacement from the same k×k soft-argmax on 2^levels-pooled tokens, coarse to
+    fine, so the final window reaches (k//2)·(2^(levels+1) − 1) tokens instead of k//2 (an
+    extension: the paper has one level). Returns (N, 2, h, w) in token units."""
+    disp = torch.zeros(fq.shape[0], 2, *fq.shape[-2:], device=fq.device)
+    for level in range(levels, 0, -1):
+        s = 2 ** level
+        size = (max(1, fq.shape[-2] // s), max(1, fq.shape[-1] // s))
+        q = F.adaptive_avg_pool2d(fq.float(), size)
+        r = F.adaptive_avg_pool2d(warp(fr, disp).float(), size)
+        step = expected_displacement(local_correlation(q, r, k, temperature), k)
+        disp = disp + F.interpolate(step, size=fq.shape[-2:], mode="bilinear", align_corners=False) * s
+    return disp
 
 
 def patch_confidence(P: torch.Tensor, c_peak: float = 1.0, c_entropy: float = 1.0) -> torch.Tensor:

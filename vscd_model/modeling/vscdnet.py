@@ -17,7 +17,8 @@ from torch import nn
 
 from vscd_model.modeling.candidates import CandidateConf, candidate_sets
 from vscd_model.modeling.change_head import ChangeHead
-from vscd_model.modeling.correspondence import local_correlation, patch_confidence, soft_argmax_warp
+from vscd_model.modeling.correspondence import (coarse_displacement, expected_displacement, local_correlation,
+                                                patch_confidence, soft_argmax_warp, warp)
 from vscd_model.modeling.decoder import QueryGuidedDecoder
 from vscd_model.modeling.frame_alignment import FrameAlignment
 
@@ -38,6 +39,7 @@ class HeadConf:
     frame_temperature: float = 0.5
     window: int = 5
     patch_temperature: float = 1.0
+    coarse_levels: int = 0          # 0: the paper's single k×k window; n: n coarser levels first
     c_peak: float = 1.0
     c_entropy: float = 1.0
     fusion_eps: float = 1e-6
@@ -97,8 +99,13 @@ class VSCDNet(nn.Module):
         qi = torch.tensor([i for i, cand in enumerate(candidates) for _ in cand], device=tokens_query.device)
         si = torch.tensor([s for cand in candidates for s in cand], device=tokens_query.device)
         eq, er = tokens_query[qi], tokens_ref[si]
-        P_patch = local_correlation(eq, er, c.window, c.patch_temperature)
-        er_warped, _ = soft_argmax_warp(er, P_patch, c.window)
+        if c.coarse_levels:
+            start = coarse_displacement(eq, er, c.window, c.coarse_levels, c.patch_temperature)
+            P_patch = local_correlation(eq, warp(er, start), c.window, c.patch_temperature)
+            er_warped = warp(er, start + expected_displacement(P_patch, c.window))
+        else:
+            P_patch = local_correlation(eq, er, c.window, c.patch_temperature)
+            er_warped, _ = soft_argmax_warp(er, P_patch, c.window)
         features = self.change_head(eq, er_warped).float()
         weight = torch.ones(len(qi), 1, *features.shape[-2:], device=features.device)
         if self.switches.patch_confidence:
@@ -108,6 +115,9 @@ class VSCDNet(nn.Module):
         return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), query_images)
 
     def forward(self, ref_images: torch.Tensor, query_images: torch.Tensor) -> VSCDOutput:
-        tr, tq = self.encode(ref_images), self.encode(query_images)
+        # one encoder batch: in training, batch-norm statistics are then shared by both videos (encoded
+        # apart, each video's lighting would be normalised away, which inference does not do)
+        tokens = self.encode(torch.cat([ref_images, query_images]))
+        tr, tq = tokens[: len(ref_images)], tokens[len(ref_images):]
         A, P, cands = self.match(tq, tr)
         return VSCDOutput(self.change_logits(tq, tr, query_images, cands, P), A, P, cands)
