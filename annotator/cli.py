@@ -389,7 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = tsub.add_parser("model", help="train VSCDNet on generated pairs (train/validation seeds)")
     t.add_argument("--out", type=Path, required=True, help="folder for weights.pt and model.json")
-    t.add_argument("--conf", choices=["bundled", "smoke"], default="bundled", help="training settings")
+    t.add_argument("--conf", choices=["bundled", "smoke", "smoke-segmenter"], default="bundled", help="training settings")
     t.add_argument("--cache", type=Path, default=Path(".cache/vscd"), help="generated and packed training pairs")
     t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small", help="frame encoder")
     t.add_argument("--sam-checkpoint", type=Path, help="sam_vit_b_01ec64.pth (with --encoder sam_vit_b; kept frozen)")

@@ -118,7 +118,9 @@ def test_sampler_keeps_frames_masks_and_overlap_together(monkeypatch):
     masks[:, :, : S // 2] = 1
     ref = np.zeros((nr, S, S, 3), np.uint8)
     ref[..., 1] = np.arange(nr)[:, None, None]
-    overlap = np.arange(nq)[:, None] * 1000.0 + np.arange(nr)[None]
+    overlap_best = (np.arange(nq) * 7 + 11) % nr  # each query frame's best reference view, unsynchronised
+    overlap = np.arange(nq)[:, None] * 1000.0 + np.arange(nr)[None]  # encodes (q, r) for the bookkeeping check
+    overlap[np.arange(nq), overlap_best] += 1e6
     sampler = data.KeyframeSampler([data.PackedPair("p", ref, query, masks, overlap)], 5, 7, seed=0)
     flips = reversals = 0
     for _ in range(40):
@@ -127,13 +129,15 @@ def test_sampler_keeps_frames_masks_and_overlap_together(monkeypatch):
         flips += flipped
         qi = s.query[:, 0, -1 if flipped else 0, 0].astype(int)
         ri = s.ref[:, 0, 0, 1].astype(int)
-        assert np.array_equal(s.overlap, qi[:, None] * 1000.0 + ri[None])
+        assert np.array_equal(s.overlap % 1e6, qi[:, None] * 1000.0 + ri[None])
         assert np.all(s.masks[:, :, (S // 2 if flipped else 0):(S if flipped else S // 2)] == 1)
         step = np.diff(qi)
         assert np.all(step > 0) or np.all(step < 0)
         reversals += step[0] < 0
         assert np.all(np.diff(ri) * np.sign(step[0]) >= 0)
         assert (qi.max() - qi.min()) >= 0.33 * (nq - 1) * 0.6
+        best = (overlap_best[qi][:, None] - ri[None]).__abs__().min(1)  # a reference near each query's best view...
+        assert np.sum(best <= 2) >= 3  # ...for most sampled query frames
     assert 5 < flips < 35 and 5 < reversals < 35
 
 
@@ -184,3 +188,32 @@ def test_training_losses_are_zero_only_for_the_truth():
     bad = torch.tensor([[0.98, 0.01, 0.01], [1 / 3, 1 / 3, 1 / 3]])
     assert train.alignment_loss(good, overlap) < train.alignment_loss(bad, overlap)
     assert abs(float(train.alignment_loss(good, overlap)) - np.log(2)) < 1e-3  # the row without overlap is skipped
+
+
+def test_frozen_segmenter_encoder_is_the_segmenters_own_and_trains_from_cached_tokens(tmp_path, video_pair):
+    import onnxruntime as ort
+
+    from annotator.segment.onnx_models import BUNDLED_DIR
+    from vscd_model.modeling.segmenter_encoder import SegmenterEncoder, make_resizable
+
+    make_resizable(BUNDLED_DIR / "encoder.onnx", tmp_path / "enc.onnx")
+    full = ort.InferenceSession(str(BUNDLED_DIR / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    enc = SegmenterEncoder(tmp_path / "enc.onnx", input_size=512, scale=2)
+    x = torch.randn(1, 3, 512, 512)
+    big = torch.nn.functional.interpolate(x, size=(1024, 1024), mode="bilinear", align_corners=False).numpy()
+    (reference,) = full.run(None, {"images": big})
+    assert np.allclose(enc(x).numpy(), reference[:, :128], atol=1e-4)  # the semantic stride-16 channels
+    assert SegmenterEncoder(tmp_path / "enc.onnx", input_size=64, scale=2)(torch.randn(3, 3, 64, 64)).shape == (3, 128, 8, 8)
+
+    info = train.main(train.confs["smoke-segmenter"], tmp_path / "model", tmp_path / "cache", progress=False)
+    assert (tmp_path / "model" / "encoder.onnx").is_file()
+    assert list((tmp_path / "cache" / "packed").glob("*/ref_tokens_*.npy"))
+    model, _ = load_model(tmp_path / "model")
+    assert model.encoder.frozen and info["parameters"] > 0
+    out = tmp_path / "pred"
+    assert cli(["-q", "predict", "--ref", str(video_pair / "reference.mp4"), "--query", str(video_pair / "query.mp4"),
+                "--out", str(out), "--model", str(tmp_path / "model"), "--keyframes", "4"]) == 0
+    assert len(list((out / "masks").glob("*.png"))) == 4
+    (tmp_path / "model" / "encoder.onnx").unlink()
+    with pytest.raises(InputError, match="encoder file is missing"):
+        load_model(tmp_path / "model")

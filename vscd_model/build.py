@@ -1,8 +1,9 @@
 """Build VSCDNet from a model folder (``model.json`` + ``weights.pt``) or from settings.
 
-``model.json`` names the encoder (``small`` with its sizes, or ``sam_vit_b`` with the path of
-the official checkpoint) and the head settings; ``weights.pt`` holds every trained tensor (a
-frozen SAM encoder's weights are read from its own checkpoint, not copied)."""
+``model.json`` names the encoder (``segmenter``: the frozen ONNX encoder file in the folder, the
+bundled default; ``small`` with its sizes, trained with the model; ``sam_vit_b`` with the path of
+the official checkpoint) and the head settings; ``weights.pt`` holds every trained tensor (frozen
+encoders are read from their own files, not copied)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import torch
 
 from annotator.errors import InputError
 from vscd_model.modeling.sam_encoder import SamViTEncoder
+from vscd_model.modeling.segmenter_encoder import SegmenterEncoder
 from vscd_model.modeling.small_encoder import SmallConvEncoder
 from vscd_model.modeling.vscdnet import HeadConf, Switches, VSCDNet
 
@@ -20,16 +22,23 @@ BUNDLED_DIR = Path(__file__).parent / "bundled"
 WEIGHTS, CARD = "weights.pt", "model.json"
 
 
-def build_encoder(spec: dict) -> torch.nn.Module:
+def build_encoder(spec: dict, root: Path | None = None) -> torch.nn.Module:
+    """The encoder a model.json describes; relative files are looked up in the model folder ``root``."""
+    if spec["name"] == "segmenter":
+        path = Path(spec["onnx"])
+        path = path if path.is_absolute() or root is None else root / path
+        if not path.is_file():
+            raise InputError(f"{path}: the model's encoder file is missing; copy the whole model folder")
+        return SegmenterEncoder(path, spec["input_size"], spec["scale"])
     if spec["name"] == "small":
         return SmallConvEncoder(spec["embed_dim"], tuple(spec["widths"]), spec["input_size"])
     if spec["name"] == "sam_vit_b":
         return SamViTEncoder.from_checkpoint(spec["checkpoint"], spec.get("input_size", 1024))
-    raise InputError(f"unknown encoder {spec['name']!r}; choose 'small' or 'sam_vit_b'")
+    raise InputError(f"unknown encoder {spec['name']!r}; choose 'segmenter', 'small' or 'sam_vit_b'")
 
 
-def build_model(model_conf: dict, switches: Switches = Switches()) -> VSCDNet:
-    return VSCDNet(build_encoder(model_conf["encoder"]), HeadConf.from_dict(model_conf.get("heads", {})), switches)
+def build_model(model_conf: dict, switches: Switches = Switches(), root: Path | None = None) -> VSCDNet:
+    return VSCDNet(build_encoder(model_conf["encoder"], root), HeadConf.from_dict(model_conf.get("heads", {})), switches)
 
 
 def trainable_state(model: VSCDNet) -> dict:
@@ -50,7 +59,7 @@ def load_model(spec: str | Path = "bundled", switches: Switches = Switches()) ->
                          "a folder written by 'annotate train model'")
     try:
         info = json.loads(card.read_text())
-        model = build_model(info["model"], switches)
+        model = build_model(info["model"], switches, root)
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(f"{card}: malformed model description ({e})") from None
     try:

@@ -43,14 +43,22 @@ class PackedPair:
     query: np.ndarray     # (N_q, S, S, 3) uint8
     masks: np.ndarray     # (N_q, S, S) float32 change coverage
     overlap: np.ndarray   # (N_q, N_r) view overlap in [0, 1]
+    ref_tokens: np.ndarray | None = None     # (N_r, D, h, w) float16, a frozen encoder's tokens
+    query_tokens: np.ndarray | None = None
 
 
 def read_frames(path: Path) -> list[np.ndarray]:
     return [f for _, f in open_recording(path).frames()]
 
 
-def pack(pair: Path, size: int, cache: Path) -> PackedPair:
-    """Pack (or load the packed) generated pair at input size ``size``."""
+def _tokens(encoder, frames: np.ndarray) -> np.ndarray:
+    return np.concatenate([encoder(transforms.to_tensor(frames[i:i + 16])).numpy().astype(np.float16)
+                           for i in range(0, len(frames), 16)])
+
+
+def pack(pair: Path, size: int, cache: Path, encoder=None, encoder_key: str = "") -> PackedPair:
+    """Pack (or load the packed) generated pair at input size ``size``; with a frozen ``encoder``
+    its tokens of every frame too (cached under ``encoder_key``)."""
     out = cache / "packed" / f"{pair.parent.name}_{pair.name}_{size}_v{PACK_VERSION}"
     if not (out / "ref.npy").is_file():
         labels = LabelSet.open(pair / "gt")
@@ -62,11 +70,21 @@ def pack(pair: Path, size: int, cache: Path) -> PackedPair:
                     .astype(np.float16))
             np.save(tmp / "overlap.npy", overlap_matrix(pair, "query", "reference", step=16).astype(np.float32))
     load = lambda k: np.load(out / f"{k}.npy")  # noqa: E731
-    return PackedPair(pair.name, load("ref"), load("query"), load("masks").astype(np.float32), load("overlap"))
+    packed = PackedPair(pair.name, load("ref"), load("query"), load("masks").astype(np.float32), load("overlap"))
+    if encoder is not None:
+        for rec in ("ref", "query"):
+            path = out / f"{rec}_tokens_{encoder_key}.npy"
+            if not path.is_file():
+                tmp = path.with_name(path.stem + ".tmp.npy")
+                np.save(tmp, _tokens(encoder, getattr(packed, rec)))
+                tmp.replace(path)
+            setattr(packed, f"{rec}_tokens", np.load(path))
+    return packed
 
 
-def pack_all(pairs: list[Path], size: int, cache: Path, progress: bool = True) -> list[PackedPair]:
-    return [pack(p, size, cache) for p in tqdm(pairs, desc="pack pairs", disable=not progress)]
+def pack_all(pairs: list[Path], size: int, cache: Path, encoder=None, encoder_key: str = "",
+             progress: bool = True) -> list[PackedPair]:
+    return [pack(p, size, cache, encoder, encoder_key) for p in tqdm(pairs, desc="pack pairs", disable=not progress)]
 
 
 def span_indices(rng: np.random.Generator, n: int, count: int, lo: float, hi: float) -> np.ndarray:
@@ -91,13 +109,18 @@ class Sample:
     query: np.ndarray
     masks: np.ndarray
     overlap: np.ndarray
+    ref_tokens: np.ndarray | None = None
+    query_tokens: np.ndarray | None = None
 
 
 class KeyframeSampler:
-    """Random training samples: a random stretch of the query video (a third to all of it) with
-    ``query_frames`` keyframes, ``ref_frames`` reference keyframes over the same stretch widened
-    by 15 % (the paths are unsynchronised, so the match is not exactly there), random horizontal
-    flip and time reversal of both, an independent photometric change per video."""
+    """Random training samples: ``query_frames`` keyframes over a random stretch of the query video
+    (a third to all of it); ``ref_frames`` reference keyframes in temporal order, half of them
+    near the best-overlap reference frame of a sampled query frame (the paths are unsynchronised:
+    the same moment of the two videos often looks elsewhere, so a stretch of the reference would
+    often hold no view of the query's), half anywhere; time reversal of both, a horizontal flip
+    (not with a frozen encoder's cached tokens), an independent photometric change of each
+    video's frames (for a frozen encoder: of the RGB the decoder sees)."""
 
     def __init__(self, pairs: list[PackedPair], query_frames: int, ref_frames: int, seed: int):
         self.pairs, self.tq, self.tr = pairs, query_frames, ref_frames
@@ -109,19 +132,23 @@ class KeyframeSampler:
         span = rng.uniform(0.33, 1.0)
         lo = rng.uniform(0, 1 - span)
         qi = span_indices(rng, len(p.query), self.tq, lo, lo + span)
-        ri = span_indices(rng, len(p.ref), self.tr, max(0, lo - 0.15), min(1, lo + span + 0.15))
+        near = p.overlap[qi].argmax(1) + rng.integers(-2, 3, len(qi))
+        near = rng.choice(near, self.tr // 2, replace=len(near) < self.tr // 2)
+        anywhere = rng.integers(0, len(p.ref), self.tr - len(near))
+        ri = np.sort(np.clip(np.concatenate([near, anywhere]), 0, len(p.ref) - 1))
+        if rng.random() < 0.5:
+            qi, ri = qi[::-1], ri[::-1]
         ref, query, masks = p.ref[ri], p.query[qi], p.masks[qi]
-        overlap = p.overlap[np.ix_(qi, ri)]
-        if rng.random() < 0.5:
+        tokens = (p.ref_tokens[ri], p.query_tokens[qi]) if p.ref_tokens is not None else (None, None)
+        if tokens[0] is None and rng.random() < 0.5:  # cached tokens cannot be flipped
             ref, query, masks = ref[:, :, ::-1], query[:, :, ::-1], masks[:, :, ::-1]
-        if rng.random() < 0.5:
-            ref, query, masks, overlap = ref[::-1], query[::-1], masks[::-1], overlap[::-1, ::-1]
         return Sample(_photometric(rng, ref), _photometric(rng, query), np.ascontiguousarray(masks),
-                      np.ascontiguousarray(overlap))
+                      np.ascontiguousarray(p.overlap[np.ix_(qi, ri)]), *tokens)
 
 
 def keyframe_sample(p: PackedPair, count: int) -> Sample:
     """The evaluation protocol: ``count`` keyframes of each video, linspace(0, L-1, T).round()."""
     qi = np.linspace(0, len(p.query) - 1, count).round().astype(int)
     ri = np.linspace(0, len(p.ref) - 1, count).round().astype(int)
-    return Sample(p.ref[ri], p.query[qi], p.masks[qi], p.overlap[np.ix_(qi, ri)])
+    tokens = (p.ref_tokens[ri], p.query_tokens[qi]) if p.ref_tokens is not None else (None, None)
+    return Sample(p.ref[ri], p.query[qi], p.masks[qi], p.overlap[np.ix_(qi, ri)], *tokens)

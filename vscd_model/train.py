@@ -11,6 +11,7 @@ overlap, which teaches a from-scratch encoder to match frames. AdamW, gradient c
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -21,18 +22,21 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from annotator.io.atomic import write_json
+from annotator.segment.onnx_models import BUNDLED_DIR as SEGMENTER_DIR
 from vscd_model import data, transforms
 from vscd_model.build import CARD, WEIGHTS, build_model, trainable_state
+from vscd_model.modeling.segmenter_encoder import make_resizable
 from vscd_model.postprocess import binarize
 
 SMALL_ENCODER = {"name": "small", "embed_dim": 64, "widths": [16, 32, 64], "input_size": 192}
+SEGMENTER_ENCODER = {"name": "segmenter", "onnx": "encoder.onnx", "input_size": 256, "scale": 2}
 
 confs = {
     "bundled": {
-        "model": {"encoder": SMALL_ENCODER, "heads": {"coarse_levels": 1}},
+        "model": {"encoder": SEGMENTER_ENCODER, "heads": {"coarse_levels": 1}},
         "pairs": {"train-default": 48, "train-hard": 4, "val-default": 8, "val-hard": 2},
-        "query_frames": 6, "ref_frames": 12, "iters": 3000, "lr": 1e-3, "weight_decay": 0.01,
-        "align_weight": 0.5, "val_every": 300, "val_keyframes": 32, "seed": 0, "threads": 2,
+        "query_frames": 6, "ref_frames": 12, "iters": 2000, "lr": 1e-3, "weight_decay": 0.01,
+        "align_weight": 0.5, "val_every": 250, "val_keyframes": 32, "seed": 0, "threads": 2,
     },
     "smoke": {
         "model": {"encoder": dict(SMALL_ENCODER, input_size=64), "heads": {}},
@@ -41,6 +45,8 @@ confs = {
         "align_weight": 0.5, "val_every": 2, "val_keyframes": 4, "seed": 0, "threads": 2,
     },
 }
+confs["smoke-segmenter"] = dict(confs["smoke"], model={"encoder": dict(SEGMENTER_ENCODER, input_size=64),
+                                                       "heads": {"coarse_levels": 1}})
 
 
 def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -62,7 +68,7 @@ def alignment_loss(matching: torch.Tensor, overlap: torch.Tensor) -> torch.Tenso
 
 
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-MIN_AREAS = (0.0, 0.001, 0.002, 0.004, 0.008)
+MIN_AREAS = (0.0, 0.001, 0.002, 0.004, 0.008, 0.012, 0.016, 0.024)
 
 
 def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
@@ -70,6 +76,16 @@ def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
     p, t = pred.astype(bool), target >= 0.5
     tp, fp, fn = (p & t).sum(), (p & ~t).sum(), (~p & t).sum()
     return float((2 * tp + 1e-6) / (2 * tp + fp + fn + 1e-6))
+
+
+def forward(model, s: data.Sample):
+    """The model on a sample, from its cached tokens when it has them."""
+    if s.ref_tokens is not None:
+        out = model.forward_tokens(torch.from_numpy(s.ref_tokens).float(), torch.from_numpy(s.query_tokens).float(),
+                                   transforms.to_tensor(s.query))
+    else:
+        out = model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query))
+    return out
 
 
 @torch.inference_mode()
@@ -80,7 +96,7 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
     runs = []
     for p in pairs:
         s = data.keyframe_sample(p, keyframes)
-        prob = torch.sigmoid(model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query)).logits)[:, 0].numpy()
+        prob = torch.sigmoid(forward(model, s).logits)[:, 0].numpy()
         runs.append((prob, s.masks))
 
     def f1(threshold, min_area):
@@ -95,25 +111,36 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
     torch.manual_seed(conf["seed"])
     torch.set_num_threads(conf["threads"])
-    size = conf["model"]["encoder"]["input_size"]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    spec = conf["model"]["encoder"]
+    if spec["name"] == "segmenter":  # the frozen encoder ships in the model folder
+        make_resizable(SEGMENTER_DIR / "encoder.onnx", out_dir / spec["onnx"])
+    model = build_model(conf["model"], root=out_dir)
+    encoder, key = None, ""
+    if model.encoder.frozen:  # tokens computed once per frame and cached with the packed pairs
+        encoder = model.encoder
+        blob = json.dumps(spec, sort_keys=True).encode()
+        key = hashlib.sha1(blob + ((out_dir / spec["onnx"]).read_bytes() if "onnx" in spec else b"")).hexdigest()[:12]
+    size = spec["input_size"]
     t0 = time.perf_counter()
-    splits = {name: data.pack_all(data.generate_split(name, n, cache, conf.get("synth"), progress), size, cache, progress)
+    splits = {name: data.pack_all(data.generate_split(name, n, cache, conf.get("synth"), progress), size, cache,
+                                  encoder, key, progress)
               for name, n in conf["pairs"].items()}
     train = [p for name, ps in splits.items() if name.startswith("train") for p in ps]
     val = [p for name, ps in splits.items() if name.startswith("val") for p in ps]
     data_s = time.perf_counter() - t0
     sampler = data.KeyframeSampler(train, conf["query_frames"], conf["ref_frames"], conf["seed"])
-    model = build_model(conf["model"])
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf["lr"], total_steps=conf["iters"], pct_start=0.05)
-    best, best_state, calibration, history = -1.0, None, None, []
+    best, best_state, history = -1.0, None, []
     t1 = time.perf_counter()
     bar = tqdm(range(1, conf["iters"] + 1), desc="train VSCDNet", disable=not progress)
     for it in bar:
         model.train()
         s = sampler.sample()
-        out = model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query))
+        out = forward(model, s)
         seg = mask_loss(out.logits, torch.from_numpy(s.masks)[:, None])
         align = alignment_loss(out.matching, torch.from_numpy(s.overlap))
         loss = seg + conf["align_weight"] * align
@@ -131,11 +158,13 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
                 tqdm.write(f"iter {it}: validation F1 {v['f1']:.4f} (threshold {v['threshold']}, min region "
                            f"{v['min_area']:.1%}); {v['f1_at_0.5']:.4f} at 0.5")
             if v["f1"] > best:
-                best, best_state, calibration = v["f1"], copy.deepcopy(trainable_state(model)), v
+                best, best_state = v["f1"], copy.deepcopy(trainable_state(model))
     train_s = time.perf_counter() - t1
+    model.load_state_dict(best_state, strict=False)  # calibrate the chosen checkpoint on validation
+    calibration = validate(model, val, conf["val_keyframes"])
     info = {
         "model": conf["model"], "keyframes": conf["val_keyframes"],
-        "threshold": calibration["threshold"], "min_area": calibration["min_area"],
+        "threshold": calibration["threshold"], "min_area": calibration["min_area"], "val_f1": round(calibration["f1"], 4),
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
                    for name, n in conf["pairs"].items()},
         "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight", "seed")},
@@ -143,8 +172,6 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
         "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
         "parameters": sum(p.numel() for p in model.parameters()),
     }
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / (WEIGHTS + ".tmp")
     torch.save(best_state, tmp)
     tmp.replace(out_dir / WEIGHTS)

@@ -118,6 +118,10 @@ class VSCDNet(nn.Module):
         # one encoder batch: in training, batch-norm statistics are then shared by both videos (encoded
         # apart, each video's lighting would be normalised away, which inference does not do)
         tokens = self.encode(torch.cat([ref_images, query_images]))
-        tr, tq = tokens[: len(ref_images)], tokens[len(ref_images):]
-        A, P, cands = self.match(tq, tr)
-        return VSCDOutput(self.change_logits(tq, tr, query_images, cands, P), A, P, cands)
+        return self.forward_tokens(tokens[: len(ref_images)], tokens[len(ref_images):], query_images)
+
+    def forward_tokens(self, tokens_ref: torch.Tensor, tokens_query: torch.Tensor,
+                       query_images: torch.Tensor) -> VSCDOutput:
+        """Stages 1-3 from patch tokens (a frozen encoder's tokens can be computed once and cached)."""
+        A, P, cands = self.match(tokens_query, tokens_ref)
+        return VSCDOutput(self.change_logits(tokens_query, tokens_ref, query_images, cands, P), A, P, cands)

@@ -1,0 +1,46 @@
+"""The shipped VSCDNet: size, provenance, and that its probabilities rank changed pixels above
+unchanged ones on the bundled example (a pair the model never saw)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from annotator.io.labels import LabelSet
+from vscd_model import data
+from vscd_model.build import BUNDLED_DIR, load_model
+from vscd_model.predict import read_keyframes
+from vscd_model.predictor import VSCDPredictor
+
+EXAMPLE = Path(__file__).parents[1] / "examples" / "pair_0000"
+
+
+def test_bundled_model_is_small_described_and_held_out_from_the_example():
+    for f in BUNDLED_DIR.iterdir():
+        assert f.stat().st_size <= 20 * 2 ** 20, f
+    card = json.loads((BUNDLED_DIR / "model.json").read_text())
+    assert (BUNDLED_DIR / "MODEL_CARD.md").is_file()
+    example_seed = json.loads((EXAMPLE / "meta.json").read_text())["seed"]
+    assert all(s["seed"] != example_seed and s["seed"] == data.SPLITS[name][0] for name, s in card["splits"].items())
+    assert card["best_val_f1"] == max(h["val_f1"] for h in card["history"])
+
+
+def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(score of a changed pixel > an unchanged one), ties counted half (probabilities in 1/255 steps)."""
+    hp = np.bincount(np.round(pos * 255).astype(int), minlength=256).astype(float)
+    hn = np.bincount(np.round(neg * 255).astype(int), minlength=256).astype(float)
+    below = np.cumsum(hn) - hn
+    return float((hp * (below + 0.5 * hn)).sum() / (hp.sum() * hn.sum()))
+
+
+def test_bundled_probabilities_rank_changed_pixels_above_unchanged_ones():
+    model, _ = load_model("bundled")
+    labels = LabelSet.open(EXAMPLE / "gt")
+    _, ref = read_keyframes(EXAMPLE / "reference.mp4", 32)
+    qi, query = read_keyframes(EXAMPLE / "query.mp4", 32, labels.frames)
+    pred = VSCDPredictor(model).predict(ref, query)
+    masks = [labels.mask(q) for q in qi]
+    pos = np.concatenate([p[m] for p, m in zip(pred.probs, masks)])
+    neg = np.concatenate([p[~m] for p, m in zip(pred.probs, masks)])
+    assert _auc(pos, neg) > 0.8
+    assert pos.mean() > 5 * neg.mean()
