@@ -197,7 +197,8 @@ def cmd_train_model(args) -> None:
             raise InputError("--encoder sam_vit_b needs --sam-checkpoint PATH (sam_vit_b_01ec64.pth)")
         enc = {"name": "sam_vit_b", "checkpoint": str(args.sam_checkpoint.resolve()), "input_size": args.input_size or 1024}
         conf = dict(conf, model=dict(conf["model"], encoder=enc))
-    info = train.main(conf, args.out, args.cache, progress=not args.quiet)
+    conf = dict(conf, **{k: v for k, v in (("iters", args.iters), ("lr", args.lr)) if v is not None})
+    info = train.main(conf, args.out, args.cache, progress=not args.quiet, init=args.init)
     print(f"trained in {info['train_seconds']:.0f} s (+{info['data_seconds']:.0f} s data); best validation F1 "
           f"{info['best_val_f1']:.3f}; wrote {args.out}/weights.pt, {args.out}/model.json")
 
@@ -394,6 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small", help="frame encoder")
     t.add_argument("--sam-checkpoint", type=Path, help="sam_vit_b_01ec64.pth (with --encoder sam_vit_b; kept frozen)")
     t.add_argument("--input-size", type=int, help="input resolution of the SAM encoder (default 1024)")
+    t.add_argument("--init", type=Path, help="continue training from this model folder (same settings)")
+    t.add_argument("--iters", type=int, help="training steps (default: the conf's)")
+    t.add_argument("--lr", type=float, help="peak learning rate (default: the conf's)")
     t.set_defaults(func=cmd_train_model)
 
     p = sub.add_parser("eval", help="measure a component against exact ground truth")

@@ -217,3 +217,17 @@ def test_frozen_segmenter_encoder_is_the_segmenters_own_and_trains_from_cached_t
     (tmp_path / "model" / "encoder.onnx").unlink()
     with pytest.raises(InputError, match="encoder file is missing"):
         load_model(tmp_path / "model")
+
+
+def test_training_continues_from_a_model_with_the_same_settings(smoke_model, tmp_path):
+    folder, first = smoke_model
+    info = train.main(dict(train.confs["smoke"], iters=2, lr=0.0), tmp_path / "more", tmp_path / "cache",
+                      progress=False, init=folder)  # learning rate 0: the weights must stay the initial ones
+    assert info["continued_from"]["history"] == first["history"]
+    start, continued = load_model(folder)[0].state_dict(), load_model(tmp_path / "more")[0].state_dict()
+    assert all(torch.equal(start[k], continued[k]) for k in start if not k.endswith("num_batches_tracked")
+               and "running" not in k)
+    other = dict(train.confs["smoke"], model={"encoder": dict(train.SMALL_ENCODER, input_size=64, embed_dim=32),
+                                              "heads": {}})
+    with pytest.raises(InputError, match="model settings differ"):
+        train.main(other, tmp_path / "bad", tmp_path / "cache", progress=False, init=folder)

@@ -21,10 +21,11 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from annotator.errors import InputError
 from annotator.io.atomic import write_json
 from annotator.segment.onnx_models import BUNDLED_DIR as SEGMENTER_DIR
 from vscd_model import data, transforms
-from vscd_model.build import CARD, WEIGHTS, build_model, trainable_state
+from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
 from vscd_model.modeling.segmenter_encoder import make_resizable
 from vscd_model.postprocess import binarize
 
@@ -108,7 +109,8 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
     return {"f1_at_0.5": grid[(0.5, 0.0)], "f1": best, "threshold": t, "min_area": a}
 
 
-def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
+def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
+    """Train (or, from ``init``'s weights, continue training) and write the model folder."""
     torch.manual_seed(conf["seed"])
     torch.set_num_threads(conf["threads"])
     out_dir = Path(out_dir)
@@ -117,6 +119,12 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
     if spec["name"] == "segmenter":  # the frozen encoder ships in the model folder
         make_resizable(SEGMENTER_DIR / "encoder.onnx", out_dir / spec["onnx"])
     model = build_model(conf["model"], root=out_dir)
+    previous = None
+    if init is not None:
+        start, previous = load_model(init)
+        if previous["model"] != conf["model"]:
+            raise InputError(f"{init}: its model settings differ from conf; continue training with the same conf")
+        model.load_state_dict(trainable_state(start), strict=False)
     encoder, key = None, ""
     if model.encoder.frozen:  # tokens computed once per frame and cached with the packed pairs
         encoder = model.encoder
@@ -172,6 +180,8 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
         "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
         "parameters": sum(p.numel() for p in model.parameters()),
     }
+    if previous is not None:
+        info["continued_from"] = {k: previous[k] for k in ("train", "history", "train_seconds") if k in previous}
     tmp = out_dir / (WEIGHTS + ".tmp")
     torch.save(best_state, tmp)
     tmp.replace(out_dir / WEIGHTS)
