@@ -42,8 +42,13 @@ def build_model(model_conf: dict, switches: Switches = Switches(), root: Path | 
 
 
 def trainable_state(model: VSCDNet) -> dict:
-    frozen = getattr(model.encoder, "frozen", False)
+    frozen = model.encoder.frozen
     return {k: v for k, v in model.state_dict().items() if not (frozen and k.startswith("encoder."))}
+
+
+def mask_settings(info: dict) -> tuple[float, float]:
+    """The threshold and minimum region size a model.json was calibrated with (0.5, 0 if none)."""
+    return info.get("threshold", 0.5), info.get("min_area", 0.0)
 
 
 def model_dir(spec: str | Path) -> Path:

@@ -2,8 +2,8 @@
 generated test pairs, in one harness, scored by ``annotate score`` (the paper's frame-wise F1).
 
 Every method sees the same keyframes (the paper's rule, 32 per video). Ablations switch modules
-off at inference on the same weights (they are not retrained). The baseline's threshold is
-and minimum region size are tuned on the validation split of the same preset, on the grid the
+off at inference on the same weights (they are not retrained). The baseline's threshold and
+minimum region size are tuned on the validation split of the same preset, on the grid the
 model's own calibration used.
 """
 
@@ -22,10 +22,10 @@ from annotator.io.labels import LabelSet, frame_name
 from annotator.synth import generate
 from vscd_model import data
 from vscd_model.baseline import ImageDifferenceBaseline
-from vscd_model.build import CARD, load_model, model_dir
+from vscd_model.build import CARD, load_model, mask_settings, model_dir
 from vscd_model.modeling.vscdnet import Switches
 from vscd_model.postprocess import binarize
-from vscd_model.predict import predict_pair, read_keyframes
+from vscd_model.predict import read_keyframes
 from vscd_model.predictor import VSCDPredictor
 from vscd_model.train import MIN_AREAS, frame_f1
 
@@ -87,20 +87,18 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
     tuned = tune_baseline(val, keyframes, work / f"val-{preset}", progress)
     pred_root = work / "pred" / f"{preset}-{seed}"
     net, info = load_model(model)
-    calibration = {"threshold": info.get("threshold", 0.5), "min_area": info.get("min_area", 0.0)}
+    threshold, min_area = mask_settings(info)
     predictor = VSCDPredictor(net)
     base = ImageDifferenceBaseline({"threshold": tuned["threshold"], "min_area": tuned["min_area"]})
     names = {name: f"m{i}" for i, name in enumerate([*ABLATIONS, BASELINE])}
     for pair in tqdm(test, desc=f"eval {preset}", disable=not progress):
         labels = LabelSet.open(pair / "gt")
+        _, rf = read_keyframes(pair / "reference.mp4", keyframes)  # decoded once for every method
+        qi, qf = read_keyframes(pair / "query.mp4", keyframes, labels.frames)
         for name, switches in ABLATIONS.items():
             net.switches = switches
-            pred = predict_pair(predictor, pair / "reference.mp4", pair / "query.mp4", keyframes, labels.frames,
-                                progress=False)
-            _write_masks(pred_root / names[name] / pair.name, pred.query_frames,
-                         [binarize(p, calibration["threshold"], calibration["min_area"]) for p in pred.probs])
-        _, rf = read_keyframes(pair / "reference.mp4", keyframes)
-        qi, qf = read_keyframes(pair / "query.mp4", keyframes, labels.frames)
+            probs = predictor.predict(rf, qf).probs
+            _write_masks(pred_root / names[name] / pair.name, qi, [binarize(p, threshold, min_area) for p in probs])
         _write_masks(pred_root / names[BASELINE] / pair.name, qi, [f.mask for f in base.predict(rf, qf)])
     net.switches = Switches()
     pairs_root = test[0].parent
@@ -110,8 +108,9 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
         methods[name] = dict(res["overall"], per_pair_f1=[round(r["f1"], 4) for r in res["pairs"]], strata=res["strata"])
     best_base = methods[BASELINE]["f1"]
     return {"preset": preset, "seed": seed, "pairs": len(test), "keyframes": keyframes, "model": str(model),
-            "model_calibration": calibration,
-            "baseline_calibration": {"threshold": tuned["threshold"], "min_area": tuned["min_area"]}, "methods": methods, "best_baseline": BASELINE,
+            "model_calibration": {"threshold": threshold, "min_area": min_area},
+            "baseline_calibration": {"threshold": tuned["threshold"], "min_area": tuned["min_area"]},
+            "methods": methods, "best_baseline": BASELINE,
             "f1_ratio_to_best_baseline": methods["VSCDNet"]["f1"] / max(best_base, 1e-9)}
 
 

@@ -1,9 +1,9 @@
 """Stage: predict change masks for a reference/query pair of recordings (``annotate predict``).
 
-Writes ``OUT/prob/<frame>.png`` (probability × 255), ``OUT/masks/<frame>.png`` (0/255: the
-probability thresholded, regions under the minimum size dropped, both as chosen on validation
-and stored in model.json; the layout ``annotate score --pred`` reads) for every query keyframe, and ``OUT/predictions.json``
-(keyframes, best-matched reference frame, candidates, changed share per frame). With
+Writes, for every query keyframe, ``OUT/prob/<frame>.png`` (probability × 255) and
+``OUT/masks/<frame>.png`` (0/255: thresholded, regions under the minimum size dropped, both as
+chosen on validation and stored in model.json; the layout ``annotate score --pred`` reads), and
+``OUT/predictions.json`` (keyframes, best-matched reference frame, candidates, changed share). With
 ``all_frames`` every other query frame is predicted from its nearest query keyframe's
 candidates. The folder is written under a temporary name and renamed when complete."""
 
@@ -20,7 +20,7 @@ from annotator.ingest import keyframe_indices
 from annotator.io.atomic import atomic_dir, write_image, write_json
 from annotator.io.labels import frame_name
 from annotator.io.recording import open_recording
-from vscd_model.build import load_model
+from vscd_model.build import load_model, mask_settings
 from vscd_model.postprocess import binarize
 from vscd_model.predictor import VSCDPredictor
 
@@ -49,9 +49,9 @@ def read_keyframes(path: Path, count: int, frames: list[int] | None = None) -> t
 
 
 def predict_pair(predictor: VSCDPredictor, ref: Path, query: Path, keyframes: int,
-                 query_pool: list[int] | None = None, progress: bool = True) -> PairPrediction:
+                 progress: bool = True) -> PairPrediction:
     ref_idx, ref_frames = read_keyframes(ref, keyframes)
-    q_idx, q_frames = read_keyframes(query, keyframes, query_pool)
+    q_idx, q_frames = read_keyframes(query, keyframes)
     with tqdm(total=3 * len(q_idx), desc=f"predict {Path(query).name}", disable=not progress, leave=False) as bar:
         pred = predictor.predict(ref_frames, q_frames, bar)
     best = [ref_idx[int(s)] for s in pred.matching.argmax(1)]
@@ -69,8 +69,9 @@ def _write_frame(out: Path, frame: int, prob: np.ndarray, threshold: float, min_
 def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bundled", all_frames: bool = False,
          progress: bool = True) -> dict:
     net, info = load_model(model)
-    threshold = conf["threshold"] if conf["threshold"] is not None else info.get("threshold", 0.5)
-    min_area = conf["min_area"] if conf["min_area"] is not None else info.get("min_area", 0.0)
+    threshold, min_area = mask_settings(info)
+    threshold = threshold if conf["threshold"] is None else conf["threshold"]
+    min_area = min_area if conf["min_area"] is None else conf["min_area"]
     predictor = VSCDPredictor(net, conf["chunk"])
     pred = predict_pair(predictor, Path(ref), Path(query), conf["keyframes"], progress=progress)
     rows = {}

@@ -23,11 +23,9 @@ class KeyframePrediction:
 
 
 class VSCDPredictor:
-    def __init__(self, model: VSCDNet, chunk: int = 8, threads: int | None = None):
+    def __init__(self, model: VSCDNet, chunk: int = 8):
         self.model, self.chunk = model.eval(), chunk
         self.size = model.encoder.input_size
-        if threads:
-            torch.set_num_threads(threads)
         self._ref_tokens = self._matching = self._candidates = None
 
     def _encode(self, frames: np.ndarray, progress=None) -> torch.Tensor:

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from annotator.errors import InputError
 from annotator.io.atomic import write_json
+from annotator.score import paper_f1
 from annotator.segment.onnx_models import BUNDLED_DIR as SEGMENTER_DIR
 from vscd_model import data, transforms
 from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
@@ -75,8 +76,7 @@ MIN_AREAS = (0.0, 0.001, 0.002, 0.004, 0.008, 0.012, 0.016, 0.024)
 def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
     """The paper's frame-wise F1 of one binary prediction against a (coverage or binary) target."""
     p, t = pred.astype(bool), target >= 0.5
-    tp, fp, fn = (p & t).sum(), (p & ~t).sum(), (~p & t).sum()
-    return float((2 * tp + 1e-6) / (2 * tp + fp + fn + 1e-6))
+    return float(paper_f1(int((p & t).sum()), int((p & ~t).sum()), int((~p & t).sum())))
 
 
 def forward(model, s: data.Sample):

@@ -29,19 +29,19 @@ class AlignmentToken(nn.Module):
 
 
 class FrameAlignment(nn.Module):
-    def __init__(self, dim: int, heads: int = 8, temperature: float = 0.5, use_token: bool = True):
+    def __init__(self, dim: int, heads: int = 8, temperature: float = 0.5):
         super().__init__()
-        self.temperature, self.use_token = temperature, use_token
+        self.temperature = temperature
         self.token = AlignmentToken(dim, heads)
         self.refine = nn.Sequential(nn.Conv2d(1, 16, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(16, 1, 1))
         nn.init.zeros_(self.refine[2].weight)
         nn.init.zeros_(self.refine[2].bias)
 
-    def descriptors(self, features: torch.Tensor) -> torch.Tensor:
-        """(T, D, h, w) patch tokens → (T, D) frame vectors."""
+    def descriptors(self, features: torch.Tensor, use_token: bool = True) -> torch.Tensor:
+        """(T, D, h, w) patch tokens → (T, D) frame vectors (mean pooling only without the token)."""
         tokens = features.flatten(2).transpose(1, 2)
         v = tokens.mean(1)
-        return v + self.token(tokens) if self.use_token else v
+        return v + self.token(tokens) if use_token else v
 
     def forward(self, v_query: torch.Tensor, v_ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Alignment logits A and soft matching P, both (T_q, T_r)."""

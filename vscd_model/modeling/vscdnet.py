@@ -87,8 +87,9 @@ class VSCDNet(nn.Module):
 
     def match(self, tokens_query: torch.Tensor, tokens_ref: torch.Tensor):
         """Stage 1: A, P_frame and the candidate sets."""
-        self.alignment.use_token = self.switches.alignment_token
-        A, P = self.alignment(self.alignment.descriptors(tokens_query), self.alignment.descriptors(tokens_ref))
+        use_token = self.switches.alignment_token
+        A, P = self.alignment(self.alignment.descriptors(tokens_query, use_token),
+                              self.alignment.descriptors(tokens_ref, use_token))
         cconf = dataclasses.replace(self.conf.candidates, top1_only=self.switches.top1_only)
         return A, P, candidate_sets(P, A, cconf)
 
