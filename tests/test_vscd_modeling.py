@@ -8,7 +8,7 @@ import torch
 
 from annotator.errors import InputError
 from vscd_model.modeling.candidates import CandidateConf, candidate_sets, matched_segments
-from vscd_model.modeling.correspondence import local_correlation, patch_confidence, soft_argmax_warp
+from vscd_model.modeling.correspondence import expected_displacement, local_correlation, patch_confidence, warp
 from vscd_model.modeling.small_encoder import SmallConvEncoder
 from vscd_model.modeling.vscdnet import HeadConf, Switches, VSCDNet, fuse
 
@@ -68,7 +68,8 @@ def test_soft_argmax_recovers_a_shift_and_warps_the_reference_onto_the_query():
     fq = torch.roll(fr, shifts=(-1, -2), dims=(2, 3))  # fq(x, y) = fr(x + 2, y + 1)
     P = local_correlation(fq, fr, k=5)
     assert torch.allclose(P.sum(1), torch.ones(2, 12, 12), atol=1e-5)
-    warped, disp = soft_argmax_warp(fr, P, k=5)
+    disp = expected_displacement(P, k=5)
+    warped = warp(fr, disp)
     inner = (slice(None), slice(None), slice(2, 9), slice(2, 9))
     assert torch.allclose(disp[:, 0][inner[0], inner[2], inner[3]], torch.full((2, 7, 7), 2.0), atol=1e-3)
     assert torch.allclose(disp[:, 1][inner[0], inner[2], inner[3]], torch.full((2, 7, 7), 1.0), atol=1e-3)
@@ -184,7 +185,7 @@ def test_sam_vit_b_loads_from_the_official_checkpoint_layout(tmp_path):
 
 
 def test_coarse_to_fine_reaches_beyond_the_window():
-    from vscd_model.modeling.correspondence import coarse_displacement, expected_displacement, warp
+    from vscd_model.modeling.correspondence import coarse_displacement
 
     g = torch.Generator().manual_seed(1)
     base = torch.nn.functional.interpolate(torch.randn(1, 64, 8, 8, generator=g), size=(32, 32), mode="bilinear",
@@ -197,3 +198,55 @@ def test_coarse_to_fine_reaches_beyond_the_window():
     inner = (0, 0, slice(8, 24), slice(6, 20))
     assert float(single[inner].mean()) <= 2.0 + 1e-4
     assert abs(float(total[inner].median()) - 5.0) < 0.5
+
+
+def test_pixel_residual_cancels_a_shift_and_a_lighting_change_but_not_a_new_object():
+    from vscd_model.modeling.correspondence import pixel_residual
+
+    g = torch.Generator().manual_seed(2)
+    smooth = torch.nn.functional.interpolate(torch.randn(1, 3, 8, 8, generator=g), size=(64, 64), mode="bilinear",
+                                             align_corners=False)
+    ref = smooth
+    query = torch.roll(smooth, shifts=-8, dims=3) * 1.7 + 0.4  # q(x) = r(x + 8 px): one token at stride 8
+    query[:, :, 20:30, 10:20] = 3.0                              # an object only the query has
+    stride, h = 8, 8
+    shift = torch.zeros(1, 2, h, h)
+    shift[:, 0] = 1.0                                            # the right flow: +1 token in x
+    weight = torch.ones(1, 1, h, h)
+    index = torch.tensor([0])
+    right = pixel_residual(query, ref, shift, weight, index, index, stride, 1e-6)
+    wrong = pixel_residual(query, ref, torch.zeros_like(shift), weight, index, index, stride, 1e-6)
+    assert right.shape == (1, 4, 64, 64)
+    background = torch.ones(64, 64, dtype=torch.bool)
+    background[18:32, 8:22] = False
+    background[:, 52:] = False                                   # where the warp leaves the reference
+    res, share = right[0, :3].mean(0), right[0, 3]
+    assert float(res[background].mean()) < 0.25 * float(wrong[0, :3].mean(0)[background].mean())
+    assert float(res[21:29, 11:19].mean()) > 4 * float(res[background].mean())
+    assert float(share[:, :50].min()) > 0.99 and float(share[:, 60:].max()) < 0.01
+
+
+def test_with_pixel_residual_the_decoder_sees_the_reference_pixels():
+    torch.manual_seed(0)
+    net = VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64),
+                  HeadConf(pixel_residual=True, decoder_widths=(32, 16, 8))).eval()
+    ref, query = torch.randn(4, 3, 64, 64), torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        tokens_ref, tokens_query = net.encode(ref), net.encode(query)
+        a = net.forward_tokens(tokens_ref, tokens_query, query, ref).logits
+        b = net.forward_tokens(tokens_ref, tokens_query, query, ref.flip(3)).logits  # same tokens, other pixels
+    assert a.shape == (2, 1, 64, 64) and not torch.allclose(a, b)
+    assert [b[0].out_channels for b in net.decoder.blocks] == [32, 16, 8]
+    assert all(rgb[0].in_channels == 3 + 4 for rgb in net.decoder.rgb.values())  # RGB, residual, covered share
+
+
+def test_the_learned_matching_projection_moves_the_patch_flow():
+    torch.manual_seed(0)
+    net = VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64),
+                  HeadConf(coarse_levels=1, match_channels=8)).train()
+    out = net(torch.randn(4, 3, 64, 64), torch.randn(2, 3, 64, 64))
+    assert out.displacement.shape == (sum(map(len, out.candidates)), 2, 8, 8)
+    out.displacement.abs().sum().backward()
+    for name in ("match_proj.0.weight", "match_proj.2.weight"):
+        grad = dict(net.named_parameters())[name].grad
+        assert grad is not None and grad.abs().sum() > 0, name

@@ -3,6 +3,7 @@
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -231,3 +232,30 @@ def test_training_continues_from_a_model_with_the_same_settings(smoke_model, tmp
                                               "heads": {}})
     with pytest.raises(InputError, match="model settings differ"):
         train.main(other, tmp_path / "bad", tmp_path / "cache", progress=False, init=folder)
+
+
+def test_exact_token_flow_carries_reference_pixels_onto_the_query(video_pair, tmp_path):
+    from annotator.matching.groundtruth import overlap_matrix
+    from vscd_model.modeling.correspondence import warp
+
+    geometry = data.pack_geometry(video_pair, tmp_path)
+    assert (tmp_path / "depth.npz").is_file()
+    ref, query = data.read_frames(video_pair / "reference.mp4"), data.read_frames(video_pair / "query.mp4")
+    grid = 48
+    geometry.ref_poses[3] = geometry.query_poses[3]  # a reference frame at a query frame's pose: no motion
+    geometry.ref_depth[3] = geometry.query_depth[3]
+    same, valid_same = data.token_flow(geometry, np.array([3]), np.array([3]), grid)
+    assert valid_same.mean() > 0.9 and np.abs(same[:, :, valid_same[0]]).max() < 1e-3
+    geometry = data.pack_geometry(video_pair, tmp_path)  # from the packed depth
+    overlap = overlap_matrix(video_pair, "query", "reference", step=16)
+    qs = np.arange(0, len(query), 6)
+    rs = overlap[qs].argmax(1)
+    flow, valid = data.token_flow(geometry, qs, rs, grid)
+    small = lambda f: torch.from_numpy(cv2.resize(f, (grid, grid), interpolation=cv2.INTER_AREA).astype(np.float32))  # noqa: E731
+    for n, (q, r) in enumerate(zip(qs, rs)):
+        v = valid[n]
+        assert v.mean() > 0.3
+        r_img = small(ref[r]).permute(2, 0, 1)[None]
+        warped = warp(r_img, torch.from_numpy(flow[n:n + 1]))[0].permute(1, 2, 0).numpy()
+        q_img = small(query[q]).numpy()
+        assert np.abs(warped - q_img)[v].mean() < 0.6 * np.abs(r_img[0].permute(1, 2, 0).numpy() - q_img)[v].mean()

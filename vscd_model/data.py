@@ -3,20 +3,25 @@
 Splits are disjoint generator seeds; evaluation refuses them (``evaluate.check_held_out``).
 A packed pair holds every reference and query frame at the model's input size, the query's
 change masks (area coverage) and the exact view overlap query × reference from the generator's
-depth and poses (the target of the optional alignment loss)."""
+depth and poses (the target of the optional alignment loss), and, for the optional flow loss,
+each frame's depth on a coarse grid with the cameras' poses."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
+import json
+
+import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.geometry import PinholeCamera, backproject_depth, project
 from annotator.io.atomic import atomic_dir
 from annotator.io.labels import LabelSet
 from annotator.io.recording import open_recording
-from annotator.matching.groundtruth import overlap_matrix
+from annotator.matching.groundtruth import depth_map, overlap_matrix
 from annotator.synth import generate
 from vscd_model import transforms
 
@@ -27,6 +32,7 @@ SPLITS = {  # name: (generator seed, preset)
     "val-hard": (4_100_000, "hard"),
 }
 PACK_VERSION = 1
+DEPTH_GRID = 64  # depth is packed at 64×64, resized to the token grid when flow targets are made
 
 
 def generate_split(split: str, pairs: int, cache: Path, synth: dict | None = None, progress: bool = True) -> list[Path]:
@@ -45,6 +51,63 @@ class PackedPair:
     overlap: np.ndarray   # (N_q, N_r) view overlap in [0, 1]
     ref_tokens: np.ndarray | None = None     # (N_r, D, h, w) float16, a frozen encoder's tokens
     query_tokens: np.ndarray | None = None
+    geometry: "PairGeometry | None" = None
+
+
+@dataclass
+class PairGeometry:
+    """Exact geometry of a generated pair, for flow targets: the camera (of the squashed square
+    frame), cam_from_world poses and depth on a DEPTH_GRID² grid per frame."""
+
+    camera: PinholeCamera
+    ref_poses: np.ndarray    # (N_r, 4, 4)
+    query_poses: np.ndarray  # (N_q, 4, 4)
+    ref_depth: np.ndarray    # (N_r, G, G) float32 metres, 0 = none
+    query_depth: np.ndarray
+
+
+def pack_geometry(pair: Path, out: Path) -> PairGeometry:
+    """The pair's geometry, its depth grids packed once under ``out``."""
+    path = out / "depth.npz"
+    if not path.is_file():
+        grids = {rec: np.stack([cv2.resize(depth_map(pair, rec, i), (DEPTH_GRID, DEPTH_GRID),
+                                           interpolation=cv2.INTER_NEAREST)
+                                for i in range(len(json.loads((pair / "gt" / "cameras.json").read_text())[rec]))])
+                 for rec in ("reference", "query")}
+        tmp = path.with_name("depth.tmp.npz")
+        np.savez(tmp, ref=grids["reference"].astype(np.float16), query=grids["query"].astype(np.float16))
+        tmp.replace(path)
+    cams = json.loads((pair / "gt" / "cameras.json").read_text())
+    depth = np.load(path)
+    camera = PinholeCamera.from_dict(cams["camera"]).scaled(DEPTH_GRID, DEPTH_GRID)
+    return PairGeometry(camera, np.array(cams["reference"]), np.array(cams["query"]),
+                        depth["ref"].astype(np.float32), depth["query"].astype(np.float32))
+
+
+def token_flow(geometry: PairGeometry, query_index: np.ndarray, ref_index: np.ndarray,
+               grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact flow from query frames to reference frames at the token grid (``grid``²), in token
+    units (dx, dy), the convention of ``correspondence.warp``: query token x corresponds to
+    reference position x + flow. Returns (N, 2, grid, grid) flow and (N, grid, grid) validity
+    (the surface point is inside the reference frame and visible there: depths agree within 5 %)."""
+    camera = geometry.camera.scaled(grid, grid)
+    ys, xs = np.mgrid[0:grid, 0:grid].astype(np.float32)
+    flow = np.zeros((len(query_index), 2, grid, grid), np.float32)
+    valid = np.zeros((len(query_index), grid, grid), bool)
+    resize = lambda d: cv2.resize(d, (grid, grid), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    for n, (q, r) in enumerate(zip(query_index, ref_index)):
+        pts = backproject_depth(camera, geometry.query_poses[q], resize(geometry.query_depth[q])).reshape(-1, 3)
+        uv, z = project(camera, geometry.ref_poses[r], pts)
+        u, v = uv[:, 0].reshape(grid, grid), uv[:, 1].reshape(grid, grid)
+        z = z.reshape(grid, grid)
+        ok = np.isfinite(u) & np.isfinite(v) & (z > 0.05)
+        ui = np.clip(np.round(np.where(ok, u, -1)), -1, grid).astype(int)
+        vi = np.clip(np.round(np.where(ok, v, -1)), -1, grid).astype(int)
+        ok &= (ui >= 0) & (ui < grid) & (vi >= 0) & (vi < grid)
+        dr = resize(geometry.ref_depth[r])[np.clip(vi, 0, grid - 1), np.clip(ui, 0, grid - 1)]
+        valid[n] = ok & (np.abs(dr - z) < 0.05 * z)
+        flow[n, 0], flow[n, 1] = np.where(ok, u - xs, 0), np.where(ok, v - ys, 0)
+    return flow, valid
 
 
 def read_frames(path: Path) -> list[np.ndarray]:
@@ -70,7 +133,8 @@ def pack(pair: Path, size: int, cache: Path, encoder=None, encoder_key: str = ""
                     .astype(np.float16))
             np.save(tmp / "overlap.npy", overlap_matrix(pair, "query", "reference", step=16).astype(np.float32))
     load = lambda k: np.load(out / f"{k}.npy")  # noqa: E731
-    packed = PackedPair(pair.name, load("ref"), load("query"), load("masks").astype(np.float32), load("overlap"))
+    packed = PackedPair(pair.name, load("ref"), load("query"), load("masks").astype(np.float32), load("overlap"),
+                        geometry=pack_geometry(pair, out))
     if encoder is not None:
         for rec in ("ref", "query"):
             path = out / f"{rec}_tokens_{encoder_key}.npy"
@@ -111,6 +175,9 @@ class Sample:
     overlap: np.ndarray
     ref_tokens: np.ndarray | None = None
     query_tokens: np.ndarray | None = None
+    geometry: PairGeometry | None = None
+    ref_index: np.ndarray | None = None    # the sampled frames' indices in the pair (for ``geometry``)
+    query_index: np.ndarray | None = None
 
 
 class KeyframeSampler:
@@ -140,10 +207,12 @@ class KeyframeSampler:
             qi, ri = qi[::-1], ri[::-1]
         ref, query, masks = p.ref[ri], p.query[qi], p.masks[qi]
         tokens = (p.ref_tokens[ri], p.query_tokens[qi]) if p.ref_tokens is not None else (None, None)
-        if tokens[0] is None and rng.random() < 0.5:  # cached tokens cannot be flipped
+        flipped = tokens[0] is None and rng.random() < 0.5  # cached tokens cannot be flipped
+        if flipped:  # (and a flipped sample has no flow targets)
             ref, query, masks = ref[:, :, ::-1], query[:, :, ::-1], masks[:, :, ::-1]
         return Sample(_photometric(rng, ref), _photometric(rng, query), np.ascontiguousarray(masks),
-                      np.ascontiguousarray(p.overlap[np.ix_(qi, ri)]), *tokens)
+                      np.ascontiguousarray(p.overlap[np.ix_(qi, ri)]), *tokens,
+                      geometry=None if tokens[0] is None and flipped else p.geometry, ref_index=ri, query_index=qi)
 
 
 def keyframe_sample(p: PackedPair, count: int) -> Sample:
@@ -151,4 +220,5 @@ def keyframe_sample(p: PackedPair, count: int) -> Sample:
     qi = np.linspace(0, len(p.query) - 1, count).round().astype(int)
     ri = np.linspace(0, len(p.ref) - 1, count).round().astype(int)
     tokens = (p.ref_tokens[ri], p.query_tokens[qi]) if p.ref_tokens is not None else (None, None)
-    return Sample(p.ref[ri], p.query[qi], p.masks[qi], p.overlap[np.ix_(qi, ri)], *tokens)
+    return Sample(p.ref[ri], p.query[qi], p.masks[qi], p.overlap[np.ix_(qi, ri)], *tokens, geometry=p.geometry,
+                  ref_index=ri, query_index=qi)

@@ -1,8 +1,9 @@
 """VSCDPredictor: frames in, change probabilities at the frames' size out.
 
-Owns preprocessing (``transforms``) and keeps the last keyframe pass (reference tokens, P_frame,
-candidate sets) so that other query frames can be predicted from their nearest query keyframe's
-candidates without redoing stage 1. Stages 2-3 run in chunks of query frames to bound memory."""
+Owns preprocessing (``transforms``) and keeps the last keyframe pass (reference tokens and
+frames, P_frame, candidate sets) so that other query frames can be predicted from their nearest
+query keyframe's candidates without redoing stage 1. Stages 2-3 run in chunks of query frames
+to bound memory."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ class VSCDPredictor:
     def __init__(self, model: VSCDNet, chunk: int = 8):
         self.model, self.chunk = model.eval(), chunk
         self.size = model.encoder.input_size
-        self._ref_tokens = self._matching = self._candidates = None
+        self._ref_tokens = self._ref_images = self._matching = self._candidates = None
 
     def _encode(self, frames: np.ndarray, progress=None) -> torch.Tensor:
         out = []
@@ -41,7 +42,7 @@ class VSCDPredictor:
         for i in range(0, len(query), self.chunk):
             sl = slice(i, i + self.chunk)
             logits = self.model.change_logits(tokens_query[sl], self._ref_tokens, transforms.to_tensor(query[sl]),
-                                              candidates[sl], matching[sl])
+                                              candidates[sl], matching[sl], self._ref_images)
             for p in torch.sigmoid(logits[:, 0]).numpy():
                 probs.append(transforms.to_frame_size(p, frame_size))
             if progress is not None:
@@ -55,6 +56,7 @@ class VSCDPredictor:
         ref = transforms.resize_frames(ref_frames, self.size)
         query = transforms.resize_frames(query_frames, self.size)
         self._ref_tokens = self._encode(ref, progress)
+        self._ref_images = transforms.to_tensor(ref)
         tokens_query = self._encode(query, progress)
         _, P, cands = self.model.match(tokens_query, self._ref_tokens)
         self._matching, self._candidates = P, cands

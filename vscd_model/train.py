@@ -5,7 +5,9 @@ mask threshold and minimum region size are chosen on validation F1 (the paper's 
 keyframes), never on test.
 Loss: BCE-with-logits + soft Dice per query keyframe, plus (our addition, weight
 ``align_weight``; 0 gives the paper's loss) the cross-entropy of P_frame against the exact view
-overlap, which teaches a from-scratch encoder to match frames. AdamW, gradient clipping 1.0.
+overlap, which teaches a from-scratch encoder to match frames, and (weight ``flow_weight``) a
+robust L1 of the patch flow against the exact flow from the generator's depth and poses, which
+teaches the learned matching projection to align patches. AdamW, gradient clipping 1.0.
 """
 
 from __future__ import annotations
@@ -32,23 +34,24 @@ from vscd_model.postprocess import binarize
 
 SMALL_ENCODER = {"name": "small", "embed_dim": 64, "widths": [16, 32, 64], "input_size": 192}
 SEGMENTER_ENCODER = {"name": "segmenter", "onnx": "encoder.onnx", "input_size": 256, "scale": 2}
+BUNDLED_HEADS = {"coarse_levels": 1, "match_channels": 64, "pixel_residual": True, "decoder_widths": [64, 32, 16]}
 
 confs = {
     "bundled": {
-        "model": {"encoder": SEGMENTER_ENCODER, "heads": {"coarse_levels": 1}},
-        "pairs": {"train-default": 48, "train-hard": 4, "val-default": 8, "val-hard": 2},
-        "query_frames": 6, "ref_frames": 12, "iters": 2000, "lr": 1e-3, "weight_decay": 0.01,
-        "align_weight": 0.5, "val_every": 250, "val_keyframes": 32, "seed": 0, "threads": 2,
+        "model": {"encoder": SEGMENTER_ENCODER, "heads": BUNDLED_HEADS},
+        "pairs": {"train-default": 96, "train-hard": 4, "val-default": 8, "val-hard": 2},
+        "query_frames": 6, "ref_frames": 12, "iters": 2500, "lr": 1e-3, "weight_decay": 0.01,
+        "align_weight": 0.5, "flow_weight": 0.2, "val_every": 250, "val_keyframes": 32, "seed": 0, "threads": 2,
     },
     "smoke": {
         "model": {"encoder": dict(SMALL_ENCODER, input_size=64), "heads": {}},
         "pairs": {"train-default": 1, "val-default": 1}, "synth": {"frames": [8, 10], "size": [96, 72]},
         "query_frames": 3, "ref_frames": 4, "iters": 4, "lr": 1e-3, "weight_decay": 0.01,
-        "align_weight": 0.5, "val_every": 2, "val_keyframes": 4, "seed": 0, "threads": 2,
+        "align_weight": 0.5, "flow_weight": 0.2, "val_every": 2, "val_keyframes": 4, "seed": 0, "threads": 2,
     },
 }
 confs["smoke-segmenter"] = dict(confs["smoke"], model={"encoder": dict(SEGMENTER_ENCODER, input_size=64),
-                                                       "heads": {"coarse_levels": 1}})
+                                                       "heads": BUNDLED_HEADS})
 
 
 def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -57,6 +60,37 @@ def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     prob = torch.sigmoid(logits)
     dice = 1 - (2 * (prob * target).sum((1, 2, 3)) + 1) / (prob.sum((1, 2, 3)) + target.sum((1, 2, 3)) + 1)
     return (bce + dice).mean()
+
+
+def _flow_targets(out, s: data.Sample, reach: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Exact flow of each candidate and the tokens it is defined on (visible, within reach)."""
+    if s.geometry is None:
+        return None
+    qi = np.array([i for i, cand in enumerate(out.candidates) for _ in cand])
+    si = np.array([r for cand in out.candidates for r in cand])
+    target, valid = data.token_flow(s.geometry, s.query_index[qi], s.ref_index[si], out.displacement.shape[-1])
+    valid &= (np.abs(target) <= reach).all(1)
+    return (target, valid) if valid.any() else None
+
+
+def flow_loss(out, s: data.Sample, reach: float) -> torch.Tensor:
+    """Charbonnier distance of each candidate's patch flow to the exact flow, over the tokens whose
+    surface point is visible in the candidate reference and within the correspondence's reach."""
+    targets = _flow_targets(out, s, reach)
+    if targets is None:
+        return out.displacement.sum() * 0
+    err = torch.sqrt(((out.displacement - torch.from_numpy(targets[0])) ** 2).sum(1) + 0.01)
+    return err[torch.from_numpy(targets[1])].mean()
+
+
+def flow_error(out, s: data.Sample, reach: float) -> tuple[float, float] | None:
+    """Mean end-point error (tokens) of the patch flow and of no flow at all, or None without targets."""
+    targets = _flow_targets(out, s, reach)
+    if targets is None:
+        return None
+    target, valid = targets
+    epe = np.linalg.norm(out.displacement.float().numpy() - target, axis=1)[valid].mean()
+    return float(epe), float(np.linalg.norm(target, axis=1)[valid].mean())
 
 
 def alignment_loss(matching: torch.Tensor, overlap: torch.Tensor) -> torch.Tensor:
@@ -83,22 +117,30 @@ def forward(model, s: data.Sample):
     """The model on a sample, from its cached tokens when it has them."""
     if s.ref_tokens is not None:
         out = model.forward_tokens(torch.from_numpy(s.ref_tokens).float(), torch.from_numpy(s.query_tokens).float(),
-                                   transforms.to_tensor(s.query))
+                                   transforms.to_tensor(s.query), transforms.to_tensor(s.ref))
     else:
         out = model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query))
     return out
 
 
+def reach(model) -> int:
+    """The largest displacement (tokens) the patch correspondence can express."""
+    return (model.conf.window // 2) * (2 ** (model.conf.coarse_levels + 1) - 1)
+
+
 @torch.inference_mode()
 def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
     """Validation F1 (mean over frames, then pairs) at sigmoid ≥ 0.5 and at the best threshold /
-    minimum region size of the grid (the calibration shipped with the model)."""
+    minimum region size of the grid (the calibration shipped with the model), and the patch
+    flow's end-point error against the exact flow (with that of no flow, for scale)."""
     model.eval()
-    runs = []
+    runs, flows = [], []
     for p in pairs:
         s = data.keyframe_sample(p, keyframes)
-        prob = torch.sigmoid(forward(model, s).logits)[:, 0].numpy()
-        runs.append((prob, s.masks))
+        out = forward(model, s)
+        runs.append((torch.sigmoid(out.logits)[:, 0].numpy(), s.masks))
+        if (e := flow_error(out, s, reach(model))) is not None:
+            flows.append(e)
 
     def f1(threshold, min_area):
         return float(np.mean([np.mean([frame_f1(binarize(a, threshold, min_area), b) for a, b in zip(prob, masks)])
@@ -106,7 +148,9 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
 
     grid = {(t, a): f1(t, a) for t in THRESHOLDS for a in MIN_AREAS}
     (t, a), best = max(grid.items(), key=lambda kv: kv[1])
-    return {"f1_at_0.5": grid[(0.5, 0.0)], "f1": best, "threshold": t, "min_area": a}
+    epe, still = (round(float(x), 3) for x in np.mean(flows, 0)) if flows else (None, None)
+    return {"f1_at_0.5": grid[(0.5, 0.0)], "f1": best, "threshold": t, "min_area": a, "flow_epe": epe,
+            "no_flow_epe": still}
 
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
@@ -151,20 +195,23 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         out = forward(model, s)
         seg = mask_loss(out.logits, torch.from_numpy(s.masks)[:, None])
         align = alignment_loss(out.matching, torch.from_numpy(s.overlap))
-        loss = seg + conf["align_weight"] * align
+        flow = flow_loss(out, s, reach(model)) if conf["flow_weight"] else torch.zeros(())
+        loss = seg + conf["align_weight"] * align + conf["flow_weight"] * flow
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         sched.step()
-        bar.set_postfix(mask=f"{seg.item():.3f}", align=f"{align.item():.3f}")
+        bar.set_postfix(mask=f"{seg.item():.3f}", align=f"{align.item():.3f}", flow=f"{flow.item():.2f}")
         if it % conf["val_every"] == 0 or it == conf["iters"]:
             v = validate(model, val, conf["val_keyframes"])
             history.append({"iter": it, "val_f1": round(v["f1"], 4), "val_f1_at_0.5": round(v["f1_at_0.5"], 4),
-                            "threshold": v["threshold"], "min_area": v["min_area"], "mask_loss": round(seg.item(), 4)})
+                            "threshold": v["threshold"], "min_area": v["min_area"], "mask_loss": round(seg.item(), 4),
+                            "flow_loss": round(flow.item(), 4), "val_flow_epe": v["flow_epe"]})
             if progress:
                 tqdm.write(f"iter {it}: validation F1 {v['f1']:.4f} (threshold {v['threshold']}, min region "
-                           f"{v['min_area']:.1%}); {v['f1_at_0.5']:.4f} at 0.5")
+                           f"{v['min_area']:.1%}); {v['f1_at_0.5']:.4f} at 0.5; flow error {v['flow_epe']} tokens "
+                           f"(no flow {v['no_flow_epe']})")
             if v["f1"] > best:
                 best, best_state = v["f1"], copy.deepcopy(trainable_state(model))
     train_s = time.perf_counter() - t1
@@ -173,9 +220,11 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     info = {
         "model": conf["model"], "keyframes": conf["val_keyframes"],
         "threshold": calibration["threshold"], "min_area": calibration["min_area"], "val_f1": round(calibration["f1"], 4),
+        "val_flow_epe": calibration["flow_epe"], "val_no_flow_epe": calibration["no_flow_epe"],
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
                    for name, n in conf["pairs"].items()},
-        "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight", "seed")},
+        "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight",
+                                       "flow_weight", "seed")},
         "best_val_f1": round(best, 4), "history": history,
         "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
         "parameters": sum(p.numel() for p in model.parameters()),

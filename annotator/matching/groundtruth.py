@@ -24,7 +24,8 @@ def instance_map(pair: Path, rec: str, i: int) -> np.ndarray:
     return cv2.imread(str(pair / "gt" / "instance" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
 
 
-def _depth(pair: Path, rec: str, i: int) -> np.ndarray:
+def depth_map(pair: Path, rec: str, i: int) -> np.ndarray:
+    """A generated pair's exact depth (metres, 0 = none) of frame i of recording ``rec``."""
     d = cv2.imread(str(pair / "gt" / "depth" / rec / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
     return d.astype(np.float32) / 1000.0
 
@@ -34,12 +35,12 @@ def overlap_matrix(pair: Path, query_rec: str, target_rec: str, step: int = 8) -
     cams = json.loads((pair / "gt" / "cameras.json").read_text())
     camera = PinholeCamera.from_dict(cams["camera"])
     Pq, Pt = np.array(cams[query_rec]), np.array(cams[target_rec])
-    depth_t = np.stack([_depth(pair, target_rec, j) for j in range(len(Pt))])
+    depth_t = np.stack([depth_map(pair, target_rec, j) for j in range(len(Pt))])
     H, W = depth_t.shape[1:]
     out = np.zeros((len(Pq), len(Pt)))
     Rt, tt = Pt[:, :3, :3], Pt[:, :3, 3]
     for i in range(len(Pq)):
-        pts = backproject_depth(camera, Pq[i], _depth(pair, query_rec, i))[::step, ::step].reshape(-1, 3)
+        pts = backproject_depth(camera, Pq[i], depth_map(pair, query_rec, i))[::step, ::step].reshape(-1, 3)
         pts = pts[np.isfinite(pts).all(1)]
         pc = np.einsum("tij,pj->tpi", Rt, pts) + tt[:, None]
         z = pc[..., 2]

@@ -54,12 +54,6 @@ def warp(fr: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     return warped.to(fr.dtype)
 
 
-def soft_argmax_warp(fr: torch.Tensor, P: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reference features bilinearly sampled at x + E[δ]; returns (warped, displacement (N, 2, h, w))."""
-    disp = expected_displacement(P, k)
-    return warp(fr, disp), disp
-
-
 def coarse_displacement(fq: torch.Tensor, fr: torch.Tensor, k: int, levels: int, temperature: float) -> torch.Tensor:
     """An initial displacement from the same k×k soft-argmax on 2^levels-pooled tokens, coarse to
     fine, so the final window reaches (k//2)·(2^(levels+1) − 1) tokens instead of k//2 (an
@@ -81,3 +75,35 @@ def patch_confidence(P: torch.Tensor, c_peak: float = 1.0, c_entropy: float = 1.
     peak = P.max(1, keepdim=True).values
     entropy = -(P * torch.log(P.clamp_min(1e-12))).sum(1, keepdim=True) / math.log(P.shape[1])
     return c_peak * peak + c_entropy * (1 - entropy)
+
+
+def standardise(images: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Per-frame, per-channel zero mean and unit variance: a global gain and offset of a video's
+    lighting cancels out of a difference of standardised frames."""
+    images = images.float()
+    mean = images.mean((2, 3), keepdim=True)
+    return (images - mean) / (images.std((2, 3), keepdim=True) + eps)
+
+
+def pixel_residual(query_images: torch.Tensor, ref_images: torch.Tensor, disp: torch.Tensor, weight: torch.Tensor,
+                   query_index: torch.Tensor, ref_index: torch.Tensor, stride: int, eps: float) -> torch.Tensor:
+    """The patch flow carried to pixels (an extension): each candidate's reference frame is warped
+    onto its query frame by the upsampled soft-argmax displacement, |standardised query −
+    standardised warped reference| is fused over the candidates with their fusion weights, pixels
+    the warp leaves empty excluded. Returns (T_q, 4, S, S): the residual's 3 channels and the
+    share of the fusion weight that covered the pixel."""
+    size = query_images.shape[-2:]
+    flow = F.interpolate(disp.float(), size=size, mode="bilinear", align_corners=False) * stride
+    ref = standardise(ref_images)[ref_index]
+    covered = warp(torch.ones_like(ref[:, :1]), flow)
+    residual = (standardise(query_images)[query_index] - warp(ref, flow)).abs()
+    w = F.interpolate(weight.float(), size=size, mode="bilinear", align_corners=False)
+    n = len(query_images)
+    return torch.cat([fuse(residual, w * covered, query_index, n, eps), fuse(covered, w, query_index, n, eps)], 1)
+
+
+def fuse(features: torch.Tensor, weight: torch.Tensor, query_index: torch.Tensor, n: int, eps: float) -> torch.Tensor:
+    """F_t = Σ_s w_ts F_ts / (Σ_s w_ts + ε) over the candidates of each query frame t."""
+    num = torch.zeros(n, *features.shape[1:], device=features.device).index_add(0, query_index, weight * features)
+    den = torch.zeros(n, *weight.shape[1:], device=features.device).index_add(0, query_index, weight)
+    return num / (den + eps)

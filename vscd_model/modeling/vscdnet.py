@@ -5,6 +5,9 @@ query keyframe's candidate set S_t (``candidates``); stage 2 warps every candida
 onto the query by local soft-argmax correspondence and computes a change feature; stage 3 fuses
 the candidates' features weighted by C_f · C_sp and decodes once per query keyframe with the
 query RGB injected. Ablation switches live in ``Switches``; they change inference, not weights.
+Extensions (``HeadConf``; off by default, so the defaults are the paper's model): coarse-to-fine
+correspondence, a learned matching projection of the tokens, and the flow-warped reference
+pixels as a second decoder guide.
 """
 
 from __future__ import annotations
@@ -17,8 +20,8 @@ from torch import nn
 
 from vscd_model.modeling.candidates import CandidateConf, candidate_sets
 from vscd_model.modeling.change_head import ChangeHead
-from vscd_model.modeling.correspondence import (coarse_displacement, expected_displacement, local_correlation,
-                                                patch_confidence, soft_argmax_warp, warp)
+from vscd_model.modeling.correspondence import (coarse_displacement, expected_displacement, fuse, local_correlation,
+                                                patch_confidence, pixel_residual, warp)
 from vscd_model.modeling.decoder import QueryGuidedDecoder
 from vscd_model.modeling.frame_alignment import FrameAlignment
 
@@ -45,12 +48,17 @@ class HeadConf:
     fusion_eps: float = 1e-6
     change_reduced: int = 32
     change_channels: int = 64
+    pixel_residual: bool = False    # an extension: the decoder also sees the flow-warped reference pixels
+    decoder_widths: tuple[int, ...] | None = None   # None: halve the channels at each ×2 step
+    match_channels: int = 0         # 0: correlate the encoder's tokens (the paper); n: a learned n-d projection
     candidates: CandidateConf = field(default_factory=CandidateConf)
 
     @classmethod
     def from_dict(cls, d: dict) -> "HeadConf":
         d = dict(d)
         d["candidates"] = CandidateConf(**d.get("candidates", {}))
+        if d.get("decoder_widths") is not None:
+            d["decoder_widths"] = tuple(d["decoder_widths"])
         return cls(**d)
 
     def to_dict(self) -> dict:
@@ -63,13 +71,7 @@ class VSCDOutput:
     alignment: torch.Tensor        # A, (T_q, T_r)
     matching: torch.Tensor         # P_frame, (T_q, T_r)
     candidates: list[list[int]]    # S_t, anchor first
-
-
-def fuse(features: torch.Tensor, weight: torch.Tensor, query_index: torch.Tensor, n: int, eps: float) -> torch.Tensor:
-    """F_t = Σ_s w_ts F_ts / (Σ_s w_ts + ε) over the candidates of each query frame t."""
-    num = torch.zeros(n, *features.shape[1:], device=features.device).index_add(0, query_index, weight * features)
-    den = torch.zeros(n, *weight.shape[1:], device=features.device).index_add(0, query_index, weight)
-    return num / (den + eps)
+    displacement: torch.Tensor     # (Σ|S_t|, 2, h, w) patch flow per candidate (query-major order), token units
 
 
 class VSCDNet(nn.Module):
@@ -79,7 +81,12 @@ class VSCDNet(nn.Module):
         dim = encoder.embed_dim
         self.alignment = FrameAlignment(dim, conf.heads, conf.frame_temperature)
         self.change_head = ChangeHead(dim, conf.change_reduced, conf.change_channels)
-        self.decoder = QueryGuidedDecoder(conf.change_channels, encoder.stride)
+        # the paper correlates SAM's tokens; a small frozen encoder's tokens need a learned projection to match well
+        self.match_proj = (nn.Sequential(nn.Conv2d(dim, conf.match_channels, 1), nn.ReLU(inplace=True),
+                                         nn.Conv2d(conf.match_channels, conf.match_channels, 3, padding=1))
+                           if conf.match_channels else None)
+        self.decoder = QueryGuidedDecoder(conf.change_channels, encoder.stride, conf.decoder_widths,
+                                          guide_channels=7 if conf.pixel_residual else 3)
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """(T, 3, S, S) normalised frames → (T, D, S/p, S/p) patch tokens."""
@@ -94,35 +101,51 @@ class VSCDNet(nn.Module):
         return A, P, candidate_sets(P, A, cconf)
 
     def change_logits(self, tokens_query: torch.Tensor, tokens_ref: torch.Tensor, query_images: torch.Tensor,
-                      candidates: list[list[int]], matching: torch.Tensor) -> torch.Tensor:
-        """Stages 2-3 for query frames i (tokens_query[i], candidates[i], matching[i])."""
+                      candidates: list[list[int]], matching: torch.Tensor,
+                      ref_images: torch.Tensor | None = None) -> torch.Tensor:
+        """Stages 2-3 for query frames i (tokens_query[i], candidates[i], matching[i]); the
+        reference frames (``ref_images``, aligned with ``tokens_ref``) only with ``pixel_residual``."""
+        return self._change(tokens_query, tokens_ref, query_images, candidates, matching, ref_images)[0]
+
+    def _change(self, tokens_query, tokens_ref, query_images, candidates, matching, ref_images):
         c = self.conf
         qi = torch.tensor([i for i, cand in enumerate(candidates) for _ in cand], device=tokens_query.device)
         si = torch.tensor([s for cand in candidates for s in cand], device=tokens_query.device)
         eq, er = tokens_query[qi], tokens_ref[si]
-        if c.coarse_levels:
-            start = coarse_displacement(eq, er, c.window, c.coarse_levels, c.patch_temperature)
-            P_patch = local_correlation(eq, warp(er, start), c.window, c.patch_temperature)
-            er_warped = warp(er, start + expected_displacement(P_patch, c.window))
+        if self.match_proj is not None:
+            mq, mr = self.match_proj(tokens_query)[qi], self.match_proj(tokens_ref)[si]
         else:
-            P_patch = local_correlation(eq, er, c.window, c.patch_temperature)
-            er_warped, _ = soft_argmax_warp(er, P_patch, c.window)
-        features = self.change_head(eq, er_warped).float()
+            mq, mr = eq, er
+        if c.coarse_levels:
+            start = coarse_displacement(mq, mr, c.window, c.coarse_levels, c.patch_temperature)
+            P_patch = local_correlation(mq, warp(mr, start), c.window, c.patch_temperature)
+            disp = start + expected_displacement(P_patch, c.window)
+        else:
+            P_patch = local_correlation(mq, mr, c.window, c.patch_temperature)
+            disp = expected_displacement(P_patch, c.window)
+        features = self.change_head(eq, warp(er, disp)).float()
         weight = torch.ones(len(qi), 1, *features.shape[-2:], device=features.device)
         if self.switches.patch_confidence:
             weight = weight * patch_confidence(P_patch, c.c_peak, c.c_entropy)
         if self.switches.frame_confidence:
             weight = weight * matching[qi, si].float()[:, None, None, None]
-        return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), query_images)
+        guide = query_images
+        if c.pixel_residual:
+            if ref_images is None:
+                raise ValueError("this model's decoder needs the reference frames (pixel_residual): pass ref_images")
+            residual = pixel_residual(query_images, ref_images, disp, weight, qi, si, self.encoder.stride, c.fusion_eps)
+            guide = torch.cat([query_images, residual.to(query_images.dtype)], 1)
+        return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), guide), disp
 
     def forward(self, ref_images: torch.Tensor, query_images: torch.Tensor) -> VSCDOutput:
         # one encoder batch: in training, batch-norm statistics are then shared by both videos (encoded
         # apart, each video's lighting would be normalised away, which inference does not do)
         tokens = self.encode(torch.cat([ref_images, query_images]))
-        return self.forward_tokens(tokens[: len(ref_images)], tokens[len(ref_images):], query_images)
+        return self.forward_tokens(tokens[: len(ref_images)], tokens[len(ref_images):], query_images, ref_images)
 
-    def forward_tokens(self, tokens_ref: torch.Tensor, tokens_query: torch.Tensor,
-                       query_images: torch.Tensor) -> VSCDOutput:
+    def forward_tokens(self, tokens_ref: torch.Tensor, tokens_query: torch.Tensor, query_images: torch.Tensor,
+                       ref_images: torch.Tensor | None = None) -> VSCDOutput:
         """Stages 1-3 from patch tokens (a frozen encoder's tokens can be computed once and cached)."""
         A, P, cands = self.match(tokens_query, tokens_ref)
-        return VSCDOutput(self.change_logits(tokens_query, tokens_ref, query_images, cands, P), A, P, cands)
+        logits, disp = self._change(tokens_query, tokens_ref, query_images, cands, P, ref_images)
+        return VSCDOutput(logits, A, P, cands, disp)
