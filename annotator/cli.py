@@ -196,7 +196,9 @@ def cmd_train_model(args) -> None:
         if not args.sam_checkpoint:
             raise InputError("--encoder sam_vit_b needs --sam-checkpoint PATH (sam_vit_b_01ec64.pth)")
         enc = {"name": "sam_vit_b", "checkpoint": str(args.sam_checkpoint.resolve()), "input_size": args.input_size or 1024}
-        conf = dict(conf, model=dict(conf["model"], encoder=enc))
+        # SAM's tokens sit at stride 16: one more ×2 decoder step, so the default widths (halving per step)
+        heads = dict(conf["model"]["heads"], decoder_widths=None)
+        conf = dict(conf, model={"encoder": enc, "heads": heads})
     conf = dict(conf, **{k: v for k, v in (("iters", args.iters), ("lr", args.lr)) if v is not None})
     info = train.main(conf, args.out, args.cache, progress=not args.quiet, init=args.init)
     print(f"trained in {info['train_seconds']:.0f} s (+{info['data_seconds']:.0f} s data); best validation F1 "

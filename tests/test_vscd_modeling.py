@@ -250,3 +250,11 @@ def test_the_learned_matching_projection_moves_the_patch_flow():
     for name in ("match_proj.0.weight", "match_proj.2.weight"):
         grad = dict(net.named_parameters())[name].grad
         assert grad is not None and grad.abs().sum() > 0, name
+
+
+def test_decoder_widths_must_match_the_token_stride():
+    from vscd_model.modeling.decoder import QueryGuidedDecoder
+
+    assert len(QueryGuidedDecoder(64, 16).blocks) == 4
+    with pytest.raises(ValueError, match="one width per"):
+        QueryGuidedDecoder(64, 16, widths=(64, 32, 16))

@@ -8,10 +8,9 @@ each frame's depth on a coarse grid with the cameras' poses."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
-
-import json
 
 import cv2
 import numpy as np
@@ -68,16 +67,15 @@ class PairGeometry:
 
 def pack_geometry(pair: Path, out: Path) -> PairGeometry:
     """The pair's geometry, its depth grids packed once under ``out``."""
+    cams = json.loads((pair / "gt" / "cameras.json").read_text())
     path = out / "depth.npz"
     if not path.is_file():
         grids = {rec: np.stack([cv2.resize(depth_map(pair, rec, i), (DEPTH_GRID, DEPTH_GRID),
-                                           interpolation=cv2.INTER_NEAREST)
-                                for i in range(len(json.loads((pair / "gt" / "cameras.json").read_text())[rec]))])
+                                           interpolation=cv2.INTER_NEAREST) for i in range(len(cams[rec]))])
                  for rec in ("reference", "query")}
         tmp = path.with_name("depth.tmp.npz")
         np.savez(tmp, ref=grids["reference"].astype(np.float16), query=grids["query"].astype(np.float16))
         tmp.replace(path)
-    cams = json.loads((pair / "gt" / "cameras.json").read_text())
     depth = np.load(path)
     camera = PinholeCamera.from_dict(cams["camera"]).scaled(DEPTH_GRID, DEPTH_GRID)
     return PairGeometry(camera, np.array(cams["reference"]), np.array(cams["query"]),

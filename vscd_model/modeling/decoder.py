@@ -21,6 +21,9 @@ class QueryGuidedDecoder(nn.Module):
         if 2 ** steps != stride or steps < 3:
             raise ValueError(f"token stride must be a power of two >= 8, got {stride}")
         widths = widths or tuple(max(16, in_channels // 2 ** (i + 1)) for i in range(steps))
+        if len(widths) != steps:
+            raise ValueError(f"decoder_widths needs one width per ×2 step: {steps} for token stride {stride}, "
+                             f"got {list(widths)}")
         self.inject = {steps - 2, steps}  # after upsampling to 1/4 and to full resolution
         self.rgb = nn.ModuleDict({str(i): nn.Sequential(nn.Conv2d(guide_channels, rgb_channels, 3, padding=1),
                                                         nn.ReLU(inplace=True))
