@@ -1,4 +1,5 @@
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +9,16 @@ from annotator.synth import generate
 
 # Small pairs without nuisances, frames stored losslessly: colours can be compared exactly.
 CLEAN = dict(frames=[18, 24], lighting_change=0.0, noise_std=0.0, jpeg_quality=0, motion_blur=0.0, format="frames")
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    """The project's real test data (``../shared/data/real`` beside the checkout, or
+    $VSCD_REAL_DATA); tests that need it are skipped, saying so, where it is not there."""
+    root = Path(os.environ.get("VSCD_REAL_DATA", Path(__file__).parents[2] / "shared" / "data" / "real"))
+    if not root.is_dir():
+        pytest.skip(f"real data not found at {root}; set VSCD_REAL_DATA to its folder")
+    return root
 
 
 @pytest.fixture(scope="session")

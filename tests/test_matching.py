@@ -96,15 +96,14 @@ def test_overlap_ground_truth_is_highest_for_the_same_pose(clean_pair):
     assert np.diag(ov).min() > 0.95
 
 
-def test_cli_match_on_real_tum_frames(tmp_path, capsys):
+def test_cli_match_on_real_tum_frames(tmp_path, capsys, real_data):
     """TUM fr3 office, odd frames against even ones: the true match of frame 2k+1 is 2k or 2k+2."""
     import json
     import os
-    from pathlib import Path
 
     from annotator.cli import main as cli
 
-    src = Path(__file__).parents[2] / "shared" / "data" / "real" / "tum_fr3_long_office"
+    src = real_data / "tum_fr3_long_office"
     frames = sorted(p for p in src.iterdir() if p.suffix == ".jpg")
     for parity in ("even", "odd"):
         (tmp_path / parity).mkdir()
