@@ -206,11 +206,11 @@ class KeyframeSampler:
         ref, query, masks = p.ref[ri], p.query[qi], p.masks[qi]
         tokens = (p.ref_tokens[ri], p.query_tokens[qi]) if p.ref_tokens is not None else (None, None)
         flipped = tokens[0] is None and rng.random() < 0.5  # cached tokens cannot be flipped
-        if flipped:  # (and a flipped sample has no flow targets)
+        if flipped:  # (and the exact geometry, unflipped, no longer fits: no flow targets)
             ref, query, masks = ref[:, :, ::-1], query[:, :, ::-1], masks[:, :, ::-1]
         return Sample(_photometric(rng, ref), _photometric(rng, query), np.ascontiguousarray(masks),
                       np.ascontiguousarray(p.overlap[np.ix_(qi, ri)]), *tokens,
-                      geometry=None if tokens[0] is None and flipped else p.geometry, ref_index=ri, query_index=qi)
+                      geometry=None if flipped else p.geometry, ref_index=ri, query_index=qi)
 
 
 def keyframe_sample(p: PackedPair, count: int) -> Sample:

@@ -116,11 +116,9 @@ def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
 def forward(model, s: data.Sample):
     """The model on a sample, from its cached tokens when it has them."""
     if s.ref_tokens is not None:
-        out = model.forward_tokens(torch.from_numpy(s.ref_tokens).float(), torch.from_numpy(s.query_tokens).float(),
-                                   transforms.to_tensor(s.query), transforms.to_tensor(s.ref))
-    else:
-        out = model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query))
-    return out
+        return model.forward_tokens(torch.from_numpy(s.ref_tokens).float(), torch.from_numpy(s.query_tokens).float(),
+                                    transforms.to_tensor(s.query), transforms.to_tensor(s.ref))
+    return model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query))
 
 
 def reach(model) -> int:
