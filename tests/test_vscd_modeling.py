@@ -201,7 +201,7 @@ def test_coarse_to_fine_reaches_beyond_the_window():
 
 
 def test_pixel_residual_cancels_a_shift_and_a_lighting_change_but_not_a_new_object():
-    from vscd_model.modeling.correspondence import pixel_residual
+    from vscd_model.modeling.correspondence import pixel_residual, to_pixels
 
     g = torch.Generator().manual_seed(2)
     smooth = torch.nn.functional.interpolate(torch.randn(1, 3, 8, 8, generator=g), size=(64, 64), mode="bilinear",
@@ -214,8 +214,8 @@ def test_pixel_residual_cancels_a_shift_and_a_lighting_change_but_not_a_new_obje
     shift[:, 0] = 1.0                                            # the right flow: +1 token in x
     weight = torch.ones(1, 1, h, h)
     index = torch.tensor([0])
-    right = pixel_residual(query, ref, shift, weight, index, index, stride, 1e-6)
-    wrong = pixel_residual(query, ref, torch.zeros_like(shift), weight, index, index, stride, 1e-6)
+    right = pixel_residual(query, ref, to_pixels(shift, (64, 64), stride), weight, index, index, 1e-6)
+    wrong = pixel_residual(query, ref, torch.zeros(1, 2, 64, 64), weight, index, index, 1e-6)
     assert right.shape == (1, 4, 64, 64)
     background = torch.ones(64, 64, dtype=torch.bool)
     background[18:32, 8:22] = False

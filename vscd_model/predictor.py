@@ -1,8 +1,8 @@
 """VSCDPredictor: frames in, change probabilities at the frames' size out.
 
 Owns preprocessing (``transforms``) and keeps the last keyframe pass (reference tokens and
-frames, P_frame, candidate sets) so that other query frames can be predicted from their nearest
-query keyframe's candidates without redoing stage 1. Stages 2-3 run in chunks of query frames
+frames, their prepared prior flow, P_frame, candidate sets) so that other query frames can be
+predicted from their nearest query keyframe's candidates without redoing stage 1. Stages 2-3 run in chunks of query frames
 to bound memory."""
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import torch
 
 from vscd_model import transforms
 from vscd_model.modeling.vscdnet import VSCDNet
+from vscd_model.prior_flow import FlowPrior
 
 
 @dataclass
@@ -27,7 +28,7 @@ class VSCDPredictor:
     def __init__(self, model: VSCDNet, chunk: int = 8):
         self.model, self.chunk = model.eval(), chunk
         self.size = model.encoder.input_size
-        self._ref_tokens = self._ref_images = self._matching = self._candidates = None
+        self._ref_tokens = self._ref_images = self._prior = self._matching = self._candidates = None
 
     def _encode(self, frames: np.ndarray, progress=None) -> torch.Tensor:
         out = []
@@ -39,10 +40,12 @@ class VSCDPredictor:
 
     def _decode(self, tokens_query, query, candidates, matching, frame_size, progress=None) -> np.ndarray:
         probs = []
+        prior = self._prior.set_query(query) if self._prior is not None else None
         for i in range(0, len(query), self.chunk):
             sl = slice(i, i + self.chunk)
+            chunk_prior = None if prior is None else (lambda q, r, i=i: prior(q + i, r))
             logits = self.model.change_logits(tokens_query[sl], self._ref_tokens, transforms.to_tensor(query[sl]),
-                                              candidates[sl], matching[sl], self._ref_images)
+                                              candidates[sl], matching[sl], self._ref_images, chunk_prior)
             for p in torch.sigmoid(logits[:, 0]).numpy():
                 probs.append(transforms.to_frame_size(p, frame_size))
             if progress is not None:
@@ -57,6 +60,7 @@ class VSCDPredictor:
         query = transforms.resize_frames(query_frames, self.size)
         self._ref_tokens = self._encode(ref, progress)
         self._ref_images = transforms.to_tensor(ref)
+        self._prior = FlowPrior(ref) if self.model.conf.prior_flow else None
         tokens_query = self._encode(query, progress)
         _, P, cands = self.model.match(tokens_query, self._ref_tokens)
         self._matching, self._candidates = P, cands

@@ -31,10 +31,11 @@ from vscd_model import data, transforms
 from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
 from vscd_model.modeling.segmenter_encoder import make_resizable
 from vscd_model.postprocess import binarize
+from vscd_model.prior_flow import FlowPrior
 
 SMALL_ENCODER = {"name": "small", "embed_dim": 64, "widths": [16, 32, 64], "input_size": 192}
 SEGMENTER_ENCODER = {"name": "segmenter", "onnx": "encoder.onnx", "input_size": 256, "scale": 2}
-BUNDLED_HEADS = {"coarse_levels": 1, "match_channels": 64, "pixel_residual": True, "decoder_widths": [64, 32, 16]}
+BUNDLED_HEADS = {"prior_flow": True, "match_channels": 64, "pixel_residual": True, "decoder_widths": [64, 32, 16]}
 
 confs = {
     "bundled": {
@@ -63,13 +64,15 @@ def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def _flow_targets(out, s: data.Sample, reach: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Exact flow of each candidate and the tokens it is defined on (visible, within reach)."""
+    """Exact flow of each candidate and the tokens it is defined on (visible, and within reach of
+    where the window search starts: the prior flow, or no flow)."""
     if s.geometry is None:
         return None
     qi = np.array([i for i, cand in enumerate(out.candidates) for _ in cand])
     si = np.array([r for cand in out.candidates for r in cand])
     target, valid = data.token_flow(s.geometry, s.query_index[qi], s.ref_index[si], out.displacement.shape[-1])
-    valid &= (np.abs(target) <= reach).all(1)
+    start = out.prior.numpy() if out.prior is not None else 0
+    valid &= (np.abs(target - start) <= reach).all(1)
     return (target, valid) if valid.any() else None
 
 
@@ -83,14 +86,16 @@ def flow_loss(out, s: data.Sample, reach: float) -> torch.Tensor:
     return err[torch.from_numpy(targets[1])].mean()
 
 
-def flow_error(out, s: data.Sample, reach: float) -> tuple[float, float] | None:
-    """Mean end-point error (tokens) of the patch flow and of no flow at all, or None without targets."""
+def flow_error(out, s: data.Sample, reach: float) -> tuple[float, float, float] | None:
+    """Mean end-point error (tokens) of the patch flow, of no flow at all and of the prior flow
+    (NaN without one), or None without targets."""
     targets = _flow_targets(out, s, reach)
     if targets is None:
         return None
     target, valid = targets
-    epe = np.linalg.norm(out.displacement.float().numpy() - target, axis=1)[valid].mean()
-    return float(epe), float(np.linalg.norm(target, axis=1)[valid].mean())
+    epe = lambda flow: float(np.linalg.norm(flow - target, axis=1)[valid].mean())  # noqa: E731
+    return (epe(out.displacement.float().numpy()), epe(np.zeros_like(target)),
+            epe(out.prior.numpy()) if out.prior is not None else float("nan"))
 
 
 def alignment_loss(matching: torch.Tensor, overlap: torch.Tensor) -> torch.Tensor:
@@ -115,14 +120,17 @@ def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
 
 def forward(model, s: data.Sample):
     """The model on a sample, from its cached tokens when it has them."""
+    prior = FlowPrior(s.ref).set_query(s.query) if model.conf.prior_flow else None
     if s.ref_tokens is not None:
         return model.forward_tokens(torch.from_numpy(s.ref_tokens).float(), torch.from_numpy(s.query_tokens).float(),
-                                    transforms.to_tensor(s.query), transforms.to_tensor(s.ref))
-    return model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query))
+                                    transforms.to_tensor(s.query), transforms.to_tensor(s.ref), prior)
+    return model(transforms.to_tensor(s.ref), transforms.to_tensor(s.query), prior)
 
 
 def reach(model) -> int:
-    """The largest displacement (tokens) the patch correspondence can express."""
+    """The largest displacement (tokens) the patch correspondence can express from where it starts."""
+    if model.conf.prior_flow:
+        return model.conf.window // 2
     return (model.conf.window // 2) * (2 ** (model.conf.coarse_levels + 1) - 1)
 
 
@@ -130,7 +138,7 @@ def reach(model) -> int:
 def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
     """Validation F1 (mean over frames, then pairs) at sigmoid ≥ 0.5 and at the best threshold /
     minimum region size of the grid (the calibration shipped with the model), and the patch
-    flow's end-point error against the exact flow (with that of no flow, for scale)."""
+    flow's end-point error against the exact flow (with those of no flow and of the prior flow)."""
     model.eval()
     runs, flows = [], []
     for p in pairs:
@@ -146,9 +154,9 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
 
     grid = {(t, a): f1(t, a) for t in THRESHOLDS for a in MIN_AREAS}
     (t, a), best = max(grid.items(), key=lambda kv: kv[1])
-    epe, still = (round(float(x), 3) for x in np.mean(flows, 0)) if flows else (None, None)
+    epe, still, prior = (round(float(x), 3) for x in np.mean(flows, 0)) if flows else (None, None, None)
     return {"f1_at_0.5": grid[(0.5, 0.0)], "f1": best, "threshold": t, "min_area": a, "flow_epe": epe,
-            "no_flow_epe": still}
+            "no_flow_epe": still, "prior_flow_epe": None if prior is None or np.isnan(prior) else prior}
 
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
@@ -209,7 +217,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
             if progress:
                 tqdm.write(f"iter {it}: validation F1 {v['f1']:.4f} (threshold {v['threshold']}, min region "
                            f"{v['min_area']:.1%}); {v['f1_at_0.5']:.4f} at 0.5; flow error {v['flow_epe']} tokens "
-                           f"(no flow {v['no_flow_epe']})")
+                           f"(no flow {v['no_flow_epe']}, prior {v['prior_flow_epe']})")
             if v["f1"] > best:
                 best, best_state = v["f1"], copy.deepcopy(trainable_state(model))
     train_s = time.perf_counter() - t1
@@ -219,6 +227,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         "model": conf["model"], "keyframes": conf["val_keyframes"],
         "threshold": calibration["threshold"], "min_area": calibration["min_area"], "val_f1": round(calibration["f1"], 4),
         "val_flow_epe": calibration["flow_epe"], "val_no_flow_epe": calibration["no_flow_epe"],
+        "val_prior_flow_epe": calibration["prior_flow_epe"],
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
                    for name, n in conf["pairs"].items()},
         "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight",

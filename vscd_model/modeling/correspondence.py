@@ -85,21 +85,30 @@ def standardise(images: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     return (images - mean) / (images.std((2, 3), keepdim=True) + eps)
 
 
-def pixel_residual(query_images: torch.Tensor, ref_images: torch.Tensor, disp: torch.Tensor, weight: torch.Tensor,
-                   query_index: torch.Tensor, ref_index: torch.Tensor, stride: int, eps: float) -> torch.Tensor:
-    """The patch flow carried to pixels (an extension): each candidate's reference frame is warped
-    onto its query frame by the upsampled soft-argmax displacement, |standardised query −
-    standardised warped reference| is fused over the candidates with their fusion weights, pixels
-    the warp leaves empty excluded. Returns (T_q, 4, S, S): the residual's 3 channels and the
-    share of the fusion weight that covered the pixel."""
+def pixel_residual(query_images: torch.Tensor, ref_images: torch.Tensor, flow: torch.Tensor, weight: torch.Tensor,
+                   query_index: torch.Tensor, ref_index: torch.Tensor, eps: float) -> torch.Tensor:
+    """The flow carried to pixels (an extension): each candidate's reference frame is warped onto
+    its query frame by its pixel flow (N, 2, S, S), |standardised query − standardised warped
+    reference| is fused over the candidates with their fusion weights (token grid, upsampled),
+    pixels the warp leaves empty excluded. Returns (T_q, 4, S, S): the residual's 3 channels and
+    the share of the fusion weight that covered the pixel."""
     size = query_images.shape[-2:]
-    flow = F.interpolate(disp.float(), size=size, mode="bilinear", align_corners=False) * stride
     ref = standardise(ref_images)[ref_index]
     covered = warp(torch.ones_like(ref[:, :1]), flow)
     residual = (standardise(query_images)[query_index] - warp(ref, flow)).abs()
     w = F.interpolate(weight.float(), size=size, mode="bilinear", align_corners=False)
     n = len(query_images)
     return torch.cat([fuse(residual, w * covered, query_index, n, eps), fuse(covered, w, query_index, n, eps)], 1)
+
+
+def to_pixels(disp: torch.Tensor, size, stride: int) -> torch.Tensor:
+    """A token-grid flow (token units) as a pixel flow at ``size`` (bilinear)."""
+    return F.interpolate(disp.float(), size=size, mode="bilinear", align_corners=False) * stride
+
+
+def to_tokens(flow: torch.Tensor, stride: int) -> torch.Tensor:
+    """A pixel flow as a token-grid flow (token units): the mean over each token's pixels."""
+    return F.avg_pool2d(flow.float(), stride) / stride
 
 
 def fuse(features: torch.Tensor, weight: torch.Tensor, query_index: torch.Tensor, n: int, eps: float) -> torch.Tensor:

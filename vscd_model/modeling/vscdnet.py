@@ -6,22 +6,25 @@ onto the query by local soft-argmax correspondence and computes a change feature
 the candidates' features weighted by C_f · C_sp and decodes once per query keyframe with the
 query RGB injected. Ablation switches live in ``Switches``; they change inference, not weights.
 Extensions (``HeadConf``; off by default, so the defaults are the paper's model): coarse-to-fine
-correspondence, a learned matching projection of the tokens, and the flow-warped reference
-pixels as a second decoder guide.
+correspondence or a classical prior flow (``vscd_model.prior_flow``) for the window to search
+around, a learned matching projection of the tokens, and the flow-warped reference pixels as a
+second decoder guide.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
 from vscd_model.modeling.candidates import CandidateConf, candidate_sets
 from vscd_model.modeling.change_head import ChangeHead
 from vscd_model.modeling.correspondence import (coarse_displacement, expected_displacement, fuse, local_correlation,
-                                                patch_confidence, pixel_residual, warp)
+                                                patch_confidence, pixel_residual, to_pixels, to_tokens, warp)
 from vscd_model.modeling.decoder import QueryGuidedDecoder
 from vscd_model.modeling.frame_alignment import FrameAlignment
 
@@ -43,6 +46,7 @@ class HeadConf:
     window: int = 5
     patch_temperature: float = 1.0
     coarse_levels: int = 0          # 0: the paper's single k×k window; n: n coarser levels first
+    prior_flow: bool = False        # an extension: search the window around a classical prior flow
     c_peak: float = 1.0
     c_entropy: float = 1.0
     fusion_eps: float = 1e-6
@@ -72,6 +76,11 @@ class VSCDOutput:
     matching: torch.Tensor         # P_frame, (T_q, T_r)
     candidates: list[list[int]]    # S_t, anchor first
     displacement: torch.Tensor     # (Σ|S_t|, 2, h, w) patch flow per candidate (query-major order), token units
+    prior: torch.Tensor | None = None  # the prior flow it refines, token units (with ``prior_flow``)
+
+
+# (query positions, reference positions) → (N, 2, S, S) pixel flows, e.g. a ``prior_flow.FlowPrior``
+PriorFn = Callable[[np.ndarray, np.ndarray], torch.Tensor]
 
 
 class VSCDNet(nn.Module):
@@ -102,13 +111,15 @@ class VSCDNet(nn.Module):
 
     def change_logits(self, tokens_query: torch.Tensor, tokens_ref: torch.Tensor, query_images: torch.Tensor,
                       candidates: list[list[int]], matching: torch.Tensor,
-                      ref_images: torch.Tensor | None = None) -> torch.Tensor:
+                      ref_images: torch.Tensor | None = None, prior: PriorFn | None = None) -> torch.Tensor:
         """Stages 2-3 for query frames i (tokens_query[i], candidates[i], matching[i]); the
-        reference frames (``ref_images``, aligned with ``tokens_ref``) only with ``pixel_residual``."""
-        return self._change(tokens_query, tokens_ref, query_images, candidates, matching, ref_images)[0]
+        reference frames (``ref_images``, aligned with ``tokens_ref``) only with ``pixel_residual``,
+        the prior flow (for positions in these arguments) only with ``prior_flow``."""
+        return self._change(tokens_query, tokens_ref, query_images, candidates, matching, ref_images, prior)[0]
 
-    def _change(self, tokens_query, tokens_ref, query_images, candidates, matching, ref_images):
+    def _change(self, tokens_query, tokens_ref, query_images, candidates, matching, ref_images, prior):
         c = self.conf
+        stride, size = self.encoder.stride, query_images.shape[-2:]
         qi = torch.tensor([i for i, cand in enumerate(candidates) for _ in cand], device=tokens_query.device)
         si = torch.tensor([s for cand in candidates for s in cand], device=tokens_query.device)
         eq, er = tokens_query[qi], tokens_ref[si]
@@ -116,8 +127,15 @@ class VSCDNet(nn.Module):
             mq, mr = self.match_proj(tokens_query)[qi], self.match_proj(tokens_ref)[si]
         else:
             mq, mr = eq, er
-        if c.coarse_levels:
+        prior_px = prior_tokens = start = None
+        if c.prior_flow:
+            if prior is None:
+                raise ValueError("this model refines a classical prior flow (prior_flow): pass prior=FlowPrior(...)")
+            prior_px = prior(qi.cpu().numpy(), si.cpu().numpy()).to(tokens_query.device)
+            start = prior_tokens = to_tokens(prior_px, stride)
+        elif c.coarse_levels:
             start = coarse_displacement(mq, mr, c.window, c.coarse_levels, c.patch_temperature)
+        if start is not None:
             P_patch = local_correlation(mq, warp(mr, start), c.window, c.patch_temperature)
             disp = start + expected_displacement(P_patch, c.window)
         else:
@@ -133,19 +151,22 @@ class VSCDNet(nn.Module):
         if c.pixel_residual:
             if ref_images is None:
                 raise ValueError("this model's decoder needs the reference frames (pixel_residual): pass ref_images")
-            residual = pixel_residual(query_images, ref_images, disp, weight, qi, si, self.encoder.stride, c.fusion_eps)
+            flow = (to_pixels(disp, size, stride) if prior_px is None
+                    else prior_px + to_pixels(disp - prior_tokens, size, stride))
+            residual = pixel_residual(query_images, ref_images, flow, weight, qi, si, c.fusion_eps)
             guide = torch.cat([query_images, residual.to(query_images.dtype)], 1)
-        return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), guide), disp
+        return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), guide), disp, prior_tokens
 
-    def forward(self, ref_images: torch.Tensor, query_images: torch.Tensor) -> VSCDOutput:
+    def forward(self, ref_images: torch.Tensor, query_images: torch.Tensor, prior: PriorFn | None = None) -> VSCDOutput:
         # one encoder batch: in training, batch-norm statistics are then shared by both videos (encoded
         # apart, each video's lighting would be normalised away, which inference does not do)
         tokens = self.encode(torch.cat([ref_images, query_images]))
-        return self.forward_tokens(tokens[: len(ref_images)], tokens[len(ref_images):], query_images, ref_images)
+        return self.forward_tokens(tokens[: len(ref_images)], tokens[len(ref_images):], query_images, ref_images,
+                                   prior)
 
     def forward_tokens(self, tokens_ref: torch.Tensor, tokens_query: torch.Tensor, query_images: torch.Tensor,
-                       ref_images: torch.Tensor | None = None) -> VSCDOutput:
+                       ref_images: torch.Tensor | None = None, prior: PriorFn | None = None) -> VSCDOutput:
         """Stages 1-3 from patch tokens (a frozen encoder's tokens can be computed once and cached)."""
         A, P, cands = self.match(tokens_query, tokens_ref)
-        logits, disp = self._change(tokens_query, tokens_ref, query_images, cands, P, ref_images)
-        return VSCDOutput(logits, A, P, cands, disp)
+        logits, disp, prior_tokens = self._change(tokens_query, tokens_ref, query_images, cands, P, ref_images, prior)
+        return VSCDOutput(logits, A, P, cands, disp, prior_tokens)

@@ -1,0 +1,97 @@
+"""The classical prior flow (ORB → homography → DIS) and VSCDNet's search around it."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from vscd_model import transforms
+from vscd_model.modeling.small_encoder import SmallConvEncoder
+from vscd_model.modeling.vscdnet import HeadConf, VSCDNet
+from vscd_model.prior_flow import FlowPrior
+
+SIZE = 256
+
+
+def textured(seed: int) -> np.ndarray:
+    """A cluttered RGB image: rectangles and discs of random colours on a noisy gradient."""
+    rng = np.random.default_rng(seed)
+    img = (np.linspace(40, 200, SIZE)[None, :, None] + rng.normal(0, 8, (SIZE, SIZE, 3))).clip(0, 255)
+    img = img.astype(np.uint8)
+    for _ in range(60):
+        c = tuple(int(v) for v in rng.integers(0, 256, 3))
+        x, y = (int(v) for v in rng.integers(0, SIZE, 2))
+        r = int(rng.integers(4, 18))
+        if rng.random() < 0.5:
+            cv2.rectangle(img, (x - r, y - r), (x + r, y + r // 2), c, -1)
+        else:
+            cv2.circle(img, (x, y), r, c, -1)
+    return img
+
+
+def similarity(angle_deg: float, scale: float, tx: float, ty: float) -> np.ndarray:
+    M = cv2.getRotationMatrix2D((SIZE / 2, SIZE / 2), angle_deg, scale)
+    M[:, 2] += (tx, ty)
+    return np.vstack([M, [0, 0, 1]])
+
+
+def exact_flow(H_query_to_ref: np.ndarray) -> np.ndarray:
+    ys, xs = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+    p = np.stack([xs, ys, np.ones_like(xs)], -1) @ H_query_to_ref.T
+    return np.stack([p[..., 0] / p[..., 2] - xs, p[..., 1] / p[..., 2] - ys], -1)
+
+
+def test_prior_flow_recovers_a_large_viewpoint_change_under_a_lighting_change():
+    ref = textured(0)
+    H = similarity(6.0, 1.08, 21.0, -14.0)  # query pixel → reference pixel: ~25 px, 3 tokens at stride 8
+    query = cv2.warpPerspective(ref, H, (SIZE, SIZE), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    query = np.clip(query.astype(np.float32) * 0.75 + 20, 0, 255).astype(np.uint8)  # darker, lifted
+    prior = FlowPrior(ref[None]).set_query(query[None])
+    truth = exact_flow(H)
+    inside = np.zeros((SIZE, SIZE), bool)
+    inside[40:-40, 40:-40] = True
+    est = prior.homography(0, 0)
+    assert est is not None
+    assert np.abs(exact_flow(est) - truth)[inside].max() < 1.5
+    flow = prior(np.array([0]), np.array([0]))[0].numpy().transpose(1, 2, 0)
+    err = np.linalg.norm(flow - truth, axis=-1)[inside]
+    assert np.median(err) < 0.75 and np.linalg.norm(truth, axis=-1)[inside].mean() > 15
+
+
+def test_without_a_homography_the_prior_is_dis_from_zero_and_no_flow_for_identical_frames():
+    frame = textured(1)
+    prior = FlowPrior(frame[None]).set_query(np.zeros_like(frame)[None])  # a black query: no features
+    assert prior.homography(0, 0) is None
+    same = FlowPrior(frame[None]).set_query(frame[None])
+    assert np.abs(same.flow(0, 0)).max() < 0.5
+
+
+def test_frames_must_be_the_models_square_frames():
+    with pytest.raises(ValueError, match="square"):
+        FlowPrior(np.zeros((2, 64, 80, 3), np.uint8))
+    with pytest.raises(ValueError, match="differ"):
+        FlowPrior(np.zeros((2, 64, 64, 3), np.uint8)).set_query(np.zeros((1, 32, 32, 3), np.uint8))
+
+
+def test_vscdnet_searches_its_window_around_the_prior_and_refuses_to_run_without_it():
+    torch.manual_seed(0)
+    net = VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64),
+                  HeadConf(prior_flow=True, pixel_residual=True, decoder_widths=(32, 16, 8))).eval()
+    rng = np.random.default_rng(0)
+    ref = rng.integers(0, 256, (4, 64, 64, 3), dtype=np.uint8)
+    query = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    shift = torch.zeros(1, 2, 64, 64)
+    shift[:, 0], shift[:, 1] = 17.0, -9.0  # pixels: 2.125 and -1.125 tokens
+
+    def constant_prior(q, r):
+        return shift.expand(len(q), -1, -1, -1)
+
+    with torch.no_grad():
+        out = net(transforms.to_tensor(ref), transforms.to_tensor(query), constant_prior)
+        with pytest.raises(ValueError, match="prior"):
+            net(transforms.to_tensor(ref), transforms.to_tensor(query))
+    assert torch.allclose(out.prior[:, 0], torch.full_like(out.prior[:, 0], 17 / 8))
+    assert torch.allclose(out.prior[:, 1], torch.full_like(out.prior[:, 1], -9 / 8))
+    window = net.conf.window // 2
+    assert (out.displacement - out.prior).abs().max() <= window + 1e-5
+    assert (out.displacement - out.prior).abs().max() > 1e-3  # the learned refinement moves it
