@@ -95,3 +95,15 @@ def test_vscdnet_searches_its_window_around_the_prior_and_refuses_to_run_without
     window = net.conf.window // 2
     assert (out.displacement - out.prior).abs().max() <= window + 1e-5
     assert (out.displacement - out.prior).abs().max() > 1e-3  # the learned refinement moves it
+
+
+def test_the_prior_path_stays_finite_under_bfloat16_autocast():
+    torch.manual_seed(0)
+    net = VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64),
+                  HeadConf(prior_flow=True, pixel_residual=True, match_channels=8, decoder_widths=(32, 16, 8))).eval()
+    rng = np.random.default_rng(1)
+    ref = rng.integers(0, 256, (4, 64, 64, 3), dtype=np.uint8)
+    query = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(transforms.to_tensor(ref) * 50, transforms.to_tensor(query) * 50, FlowPrior(ref).set_query(query))
+    assert torch.isfinite(out.logits.float()).all() and torch.isfinite(out.displacement.float()).all()
