@@ -107,3 +107,12 @@ def test_the_prior_path_stays_finite_under_bfloat16_autocast():
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         out = net(transforms.to_tensor(ref) * 50, transforms.to_tensor(query) * 50, FlowPrior(ref).set_query(query))
     assert torch.isfinite(out.logits.float()).all() and torch.isfinite(out.displacement.float()).all()
+
+
+def test_threads_give_the_same_flows_as_one():
+    frames = np.stack([textured(seed) for seed in range(4)])
+    query = np.stack([cv2.warpAffine(f, similarity(3.0, 1.02, 9.0, 4.0)[:2], (SIZE, SIZE)) for f in frames[:3]])
+    qi, ri = np.array([0, 0, 1, 2, 2]), np.array([0, 1, 1, 2, 3])
+    one = FlowPrior(frames, {"workers": 1}).set_query(query)(qi, ri)
+    two = FlowPrior(frames, {"workers": 2}).set_query(query)(qi, ri)
+    assert torch.equal(one, two) and one.abs().max() > 1

@@ -14,7 +14,10 @@ reference pixel x + flow.
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -24,7 +27,8 @@ from annotator.warps.homography import estimate
 
 confs = {
     "default": {"orb_features": 2000, "fast_threshold": 10, "ratio": 0.85, "flow_size": 128, "dis_preset": "medium",
-                "homography": {"ransac_px": 7.5, "min_inliers": 15, "min_spread": 0.04, "margin": None}},
+                "homography": {"ransac_px": 7.5, "min_inliers": 15, "min_spread": 0.04, "margin": None},
+                "workers": 2},  # threads: OpenCV releases the GIL, and its own parallelism leaves cores idle here
 }
 DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
@@ -37,30 +41,48 @@ class PreparedFrame:
     grey: np.ndarray               # (flow_size, flow_size) uint8, DIS's input
 
 
+@lru_cache(maxsize=None)
+def _pool(workers: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(workers, thread_name_prefix="flow-prior")
+
+
 class FlowPrior:
     """Prior flows from the frames of a query keyframe set to those of a reference set: the
-    reference frames are prepared once (``set_query`` then swaps the query frames)."""
+    reference frames are prepared once (``set_query`` then swaps the query frames). Frames and
+    pairs are worked on by ``workers`` threads, each with its own OpenCV objects; every result
+    depends on its own inputs only, so it is the same with any number of workers."""
 
     def __init__(self, ref_frames: np.ndarray, conf: dict | None = None):
         self.conf = dict(confs["default"], **(conf or {}))
         if ref_frames.ndim != 4 or ref_frames.shape[1] != ref_frames.shape[2]:
             raise ValueError(f"FlowPrior expects the model's square frames (T, S, S, 3), got {ref_frames.shape}")
         self.size = int(ref_frames.shape[1])
-        self._orb = cv2.ORB_create(nfeatures=self.conf["orb_features"], fastThreshold=self.conf["fast_threshold"])
-        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-        self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.conf["dis_preset"]])
-        self.ref = [self._prepare(f) for f in ref_frames]
+        self._local = threading.local()
+        self.ref = self._map(self._prepare, list(ref_frames))
         self.query: list[PreparedFrame] = []
 
     def set_query(self, query_frames: np.ndarray) -> "FlowPrior":
         if query_frames.shape[1:3] != (self.size, self.size):
             raise ValueError(f"query frames {query_frames.shape[1:3]} differ from the reference frames' {self.size}²")
-        self.query = [self._prepare(f) for f in query_frames]
+        self.query = self._map(self._prepare, list(query_frames))
         return self
+
+    def _map(self, fn, items: list) -> list:
+        workers = self.conf["workers"]
+        return list(_pool(workers).map(fn, items)) if workers > 1 and len(items) > 1 else [fn(i) for i in items]
+
+    def _tools(self) -> threading.local:
+        """This thread's ORB detector, matcher and DIS (OpenCV objects are not shared across threads)."""
+        t = self._local
+        if not hasattr(t, "dis"):
+            t.orb = cv2.ORB_create(nfeatures=self.conf["orb_features"], fastThreshold=self.conf["fast_threshold"])
+            t.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+            t.dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.conf["dis_preset"]])
+        return t
 
     def _prepare(self, frame: np.ndarray) -> PreparedFrame:
         grey = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
-        kps, desc = self._orb.detectAndCompute(grey, None)
+        kps, desc = self._tools().orb.detectAndCompute(grey, None)
         small = cv2.resize(grey, (self.conf["flow_size"],) * 2, interpolation=cv2.INTER_AREA)
         return PreparedFrame(np.array([k.pt for k in kps], np.float32).reshape(-1, 2), desc, small)
 
@@ -69,7 +91,7 @@ class FlowPrior:
         a, b = self.query[q], self.ref[r]
         if a.descriptors is None or b.descriptors is None or len(a.keypoints) < 2 or len(b.keypoints) < 2:
             return None
-        pairs = self._matcher.knnMatch(a.descriptors, b.descriptors, k=2)
+        pairs = self._tools().matcher.knnMatch(a.descriptors, b.descriptors, k=2)
         good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < self.conf["ratio"] * m[1].distance]
         src = a.keypoints[[m.queryIdx for m in good]].reshape(-1, 2)
         dst = b.keypoints[[m.trainIdx for m in good]].reshape(-1, 2)
@@ -87,10 +109,10 @@ class FlowPrior:
             ys, xs = np.mgrid[0:n, 0:n].astype(np.float64)
             p = np.stack([xs, ys, np.ones_like(xs)], -1) @ Hs.T
             init = np.stack([p[..., 0] / p[..., 2] - xs, p[..., 1] / p[..., 2] - ys], -1).astype(np.float32)
-        flow = self._dis.calc(self.query[q].grey, self.ref[r].grey, init)
+        flow = self._tools().dis.calc(self.query[q].grey, self.ref[r].grey, init)
         return cv2.resize(flow, (self.size, self.size), interpolation=cv2.INTER_LINEAR) * (self.size / n)
 
     def __call__(self, query_index, ref_index) -> torch.Tensor:
         """(N, 2, size, size) pixel flows for the pairs (query_index[i], ref_index[i])."""
-        flows = [self.flow(int(q), int(r)) for q, r in zip(query_index, ref_index)]
+        flows = self._map(lambda qr: self.flow(*qr), [(int(q), int(r)) for q, r in zip(query_index, ref_index)])
         return torch.from_numpy(np.stack(flows).transpose(0, 3, 1, 2).copy())
