@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from annotator.warps.homography import warp_points
 from vscd_model import transforms
 from vscd_model.modeling.small_encoder import SmallConvEncoder
 from vscd_model.modeling.vscdnet import HeadConf, VSCDNet
@@ -36,9 +37,9 @@ def similarity(angle_deg: float, scale: float, tx: float, ty: float) -> np.ndarr
 
 
 def exact_flow(H_query_to_ref: np.ndarray) -> np.ndarray:
-    ys, xs = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
-    p = np.stack([xs, ys, np.ones_like(xs)], -1) @ H_query_to_ref.T
-    return np.stack([p[..., 0] / p[..., 2] - xs, p[..., 1] / p[..., 2] - ys], -1)
+    ys, xs = np.mgrid[0:SIZE, 0:SIZE]
+    grid = np.stack([xs, ys], -1).reshape(-1, 2)
+    return (warp_points(H_query_to_ref, grid) - grid).reshape(SIZE, SIZE, 2)
 
 
 def test_prior_flow_recovers_a_large_viewpoint_change_under_a_lighting_change():

@@ -2,8 +2,8 @@
 
 Owns preprocessing (``transforms``) and keeps the last keyframe pass (reference tokens and
 frames, their prepared prior flow, P_frame, candidate sets) so that other query frames can be
-predicted from their nearest query keyframe's candidates without redoing stage 1. Stages 2-3 run in chunks of query frames
-to bound memory."""
+predicted from their nearest query keyframe's candidates without redoing stage 1. Stages 2-3
+run in chunks of query frames to bound memory."""
 
 from __future__ import annotations
 

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from annotator.warps.homography import estimate
+from annotator.warps.homography import estimate, warp_points
 
 confs = {
     "default": {"orb_features": 2000, "fast_threshold": 10, "ratio": 0.85, "flow_size": 128, "dis_preset": "medium",
@@ -106,9 +106,9 @@ class FlowPrior:
         if H is not None:
             s = np.diag([n / self.size, n / self.size, 1.0])
             Hs = s @ H @ np.linalg.inv(s)
-            ys, xs = np.mgrid[0:n, 0:n].astype(np.float64)
-            p = np.stack([xs, ys, np.ones_like(xs)], -1) @ Hs.T
-            init = np.stack([p[..., 0] / p[..., 2] - xs, p[..., 1] / p[..., 2] - ys], -1).astype(np.float32)
+            ys, xs = np.mgrid[0:n, 0:n]
+            grid = np.stack([xs, ys], -1).reshape(-1, 2)
+            init = (warp_points(Hs, grid) - grid).reshape(n, n, 2).astype(np.float32)
         flow = self._tools().dis.calc(self.query[q].grey, self.ref[r].grey, init)
         return cv2.resize(flow, (self.size, self.size), interpolation=cv2.INTER_LINEAR) * (self.size / n)
 
