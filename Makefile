@@ -15,7 +15,7 @@ $(BIN)/annotate: pyproject.toml
 
 demo: $(BIN)/annotate
 	$(BIN)/annotate ingest examples/pair_0000/reference.mp4 --out demo_out --keyframes 32
-	$(BIN)/annotate -q match --query examples/pair_0000/query.mp4 --target examples/pair_0000/auxiliary.mp4 \
+	$(BIN)/annotate match --query examples/pair_0000/query.mp4 --target examples/pair_0000/auxiliary.mp4 \
 		--out demo_out/match --reconstruct --intrinsics 277.128,277.128,159.5,119.5 > demo_out/match.txt
 	grep -v '^{' demo_out/match.txt
 	$(BIN)/annotate -q predict --ref examples/pair_0000/reference.mp4 --query examples/pair_0000/query.mp4 \
@@ -23,6 +23,7 @@ demo: $(BIN)/annotate
 	$(BIN)/annotate -q score --labels examples/pair_0000 --pred demo_out/predict | grep -v '^{'
 
 test: $(BIN)/annotate
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
 bench: $(BIN)/annotate

@@ -4,3 +4,14 @@
 class InputError(Exception):
     """Bad user input (a missing or corrupt file, an unusable setting): names the input and
     what to do. The CLI prints it as ``error: <message>`` and exits with status 2."""
+
+
+def warn(message: str) -> None:
+    """A one-line warning on stderr (work goes on: e.g. a corrupt cache is recomputed)."""
+    import sys
+
+    print(f"warning: {message}", file=sys.stderr)
+
+
+CACHE_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError)
+"""What reading a truncated or malformed cache file raises (numpy, json, zipfile): recompute it."""

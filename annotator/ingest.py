@@ -9,6 +9,7 @@ resized to a working resolution that keeps the aspect ratio and stored losslessl
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,22 +17,30 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from annotator.errors import InputError
+from annotator.errors import CACHE_ERRORS, InputError, warn
 from annotator.io.atomic import atomic_dir, write_image, write_json
 from annotator.io.recording import open_recording
 
 INGEST_VERSION = 1
 
-confs = {
-    "full": {"stride": 1, "max_side": None},
-    "default": {"stride": 1, "max_side": 640},
-    "keyframes32": {"keyframes": 32, "max_side": 640},
-}
+confs = {"default": {"stride": 1, "max_side": 640}}
 
 
 def keyframe_indices(num_frames: int, count: int) -> list[int]:
     """The paper's keyframe rule: ``linspace(0, L-1, T).round()``."""
     return np.linspace(0, num_frames - 1, count).round().astype(int).tolist()
+
+
+def keyframes_within(num_frames: int, count: int) -> list[int]:
+    """The paper's rule, never asking for more frames than the recording has: with T > L every
+    frame once (the rule itself would repeat frames, at the cost of T decoded images)."""
+    return keyframe_indices(num_frames, min(count, num_frames))
+
+
+def cache_name(text: str) -> str:
+    """A recording's name made safe as one folder name inside the output folder."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._")
+    return name or "recording"
 
 
 def sample_indices(num_frames: int, fps: float | None, *, stride: int | None = None,
@@ -43,7 +52,7 @@ def sample_indices(num_frames: int, fps: float | None, *, stride: int | None = N
     if keyframes is not None:
         if keyframes < 1:
             raise InputError(f"keyframes must be >= 1 (got {keyframes})")
-        return keyframe_indices(num_frames, keyframes)
+        return keyframes_within(num_frames, keyframes)
     if every_s is not None:
         if not fps:
             raise InputError(f"{source}: has no frame rate (a folder of images); sample by stride or "
@@ -109,23 +118,24 @@ def _cache_key(path: Path, conf: dict, fps: float | None) -> dict:
 
 
 def main(conf: dict, recording: str | Path, out_dir: str | Path, name: str | None = None,
-         fps: float | None = None, progress: bool = True) -> FrameSet:
-    """Decode ``recording`` into ``out_dir/frames/<name>/`` (reused when already there)."""
+         fps: float | None = None, progress: bool = True, force: bool = False) -> FrameSet:
+    """Decode ``recording`` into ``out_dir/frames/<name>/`` (reused when already there). ``name``
+    (default: the recording's) is made one safe folder name, so nothing lands outside ``out_dir``."""
     recording, out_dir = Path(recording), Path(out_dir)
     rec = open_recording(recording, fps)
-    name = name or recording.stem
+    name = cache_name(name or recording.resolve().stem)
     root = out_dir / "frames" / name
     key = _cache_key(recording, conf, fps)
     if (root / "index.json").is_file():
         try:
             if json.loads((root / "index.json").read_text()).get("key") == key:
                 return FrameSet.load(root)
-        except ValueError:
-            pass
+        except CACHE_ERRORS:
+            warn(f"{root}: corrupt frame cache; decoding again")
     indices = sample_indices(rec.num_frames, rec.fps, stride=conf.get("stride"), every_s=conf.get("every_s"),
                              keyframes=conf.get("keyframes"), source=str(recording))
     size = working_size(rec.size, conf.get("max_side"))
-    with atomic_dir(root) as tmp:
+    with atomic_dir(root, "ingest", force) as tmp:
         bar = tqdm(total=len(indices), desc=f"decode {name}", unit="frame", disable=not progress, leave=False)
         written = []
         for idx, frame in rec.frames(indices):

@@ -23,9 +23,12 @@ import numpy as np
 
 from annotator.errors import InputError
 from annotator.io.labels import LabelSet, frame_name
+from annotator.io.recording import fingerprint
+from annotator.io.pairs import read_meta
 
 EPS = 1e-6
 PAPER_RESOLUTION = 1024
+MIN_RESOLUTION = 256
 LENGTH_BINS = ((0, 900, "low (<900 frames)"), (900, 1501, "mid (900-1500)"), (1501, 10**9, "high (>1500)"))
 CHANGE_BINS = ((0, 5, "low (<5 changes)"), (5, 16, "mid (5-15)"), (16, 10**6, "high (>15)"))
 
@@ -76,9 +79,50 @@ def score_frame(label: np.ndarray, pred: np.ndarray, frame: int, resolution: int
     return FrameScore(frame, paper_f1(tp, fp, fn), tp / union if union else 1.0, tp, fp, fn, not label.any(), change)
 
 
+def _labels_query(labels_dir: Path, labels: LabelSet) -> str | None:
+    """The fingerprint of the query recording the labels belong to, where it is known."""
+    index = json.loads((labels_dir / "labels.json").read_text())
+    if index.get("query_fingerprint"):
+        return index["query_fingerprint"]
+    meta_path = labels_dir.parent / "meta.json"
+    if labels_dir.name == "gt" and meta_path.is_file():
+        query = labels_dir.parent / read_meta(labels_dir.parent)["recordings"]["query"]["path"]
+        return fingerprint(query) if query.exists() else None
+    return None
+
+
+def _predictions_query(pred_dir: Path) -> tuple[str | None, str]:
+    """(fingerprint, path as written) of the query recording a prediction folder was made from."""
+    path = pred_dir / "predictions.json"
+    if not path.is_file():
+        return None, ""
+    try:
+        summary = json.loads(path.read_text())
+    except ValueError:
+        raise InputError(f"{path}: malformed predictions.json; predict again") from None
+    query = summary.get("query", "")
+    if summary.get("query_fingerprint"):
+        return summary["query_fingerprint"], query
+    return (fingerprint(query) if query and Path(query).exists() else None), query
+
+
+def check_same_query(labels_dir: Path, labels: LabelSet, pred_dir: Path) -> bool | None:
+    """True when the predictions were made from the labels' query recording, None when it cannot
+    be told; a mismatch (e.g. swapped pairs) is refused."""
+    theirs, query = _predictions_query(pred_dir)
+    ours = _labels_query(labels_dir, labels) if theirs else None
+    if theirs is None or ours is None:
+        return None
+    if theirs != ours:
+        raise InputError(f"{pred_dir}: predicted from the query recording {query}, which is not the query of the "
+                         f"labels in {labels_dir}; score each prediction folder against its own pair's labels")
+    return True
+
+
 def score_pair(labels_dir: Path, pred_dir: Path, resolution: int | None = PAPER_RESOLUTION,
                flag_threshold: float = 0.005) -> dict:
     labels = LabelSet.open(labels_dir)
+    same_query = check_same_query(labels_dir, labels, pred_dir)
     frames = prediction_frames(pred_dir)
     if not frames:
         raise InputError(f"{pred_dir}/masks: no prediction masks")
@@ -101,13 +145,15 @@ def score_pair(labels_dir: Path, pred_dir: Path, resolution: int | None = PAPER_
     meta = _pair_meta(labels_dir)
     return {
         "labels": str(labels_dir), "pred": str(pred_dir), "frames": len(scores),
+        "labelled_frames": len(labels.frames), "scored_frames": frames, "same_query_recording": same_query,
         "f1": float(np.mean([s.f1 for s in scores])), "iou": float(np.mean([s.iou for s in scores])),
         "precision": tp / (tp + fp) if tp + fp else 1.0, "recall": tp / (tp + fn) if tp + fn else 1.0,
         "false_alarm_rate": float(np.mean([s.fp > 0 for s in empty])) if empty else None,
         "empty_label_frames": len(empty),
         "flagged_frames": len(flagged),
         "flag_hit_rate": float(np.mean([not s.label_empty for s in flagged])) if flagged else None,
-        "changed_frames_flagged": float(np.mean([s.change_score > flag_threshold for s in changed])) if changed else None,
+        "changed_frames_flagged": (float(np.mean([s.change_score > flag_threshold for s in changed]))
+                                   if changed else None),
         "video_length": meta.get("length"), "changes": meta.get("changes"),
         "frame_scores": [{"frame": s.frame, "f1": round(s.f1, 6), "iou": round(s.iou, 6),
                           "change_score": round(s.change_score, 6), "label_empty": s.label_empty} for s in scores],
@@ -116,10 +162,9 @@ def score_pair(labels_dir: Path, pred_dir: Path, resolution: int | None = PAPER_
 
 def _pair_meta(labels_dir: Path) -> dict:
     """Video length and change count from a generated pair's meta.json, when there is one."""
-    meta_path = labels_dir.parent / "meta.json"
-    if not meta_path.is_file():
+    if not (labels_dir.parent / "meta.json").is_file():
         return {}
-    meta = json.loads(meta_path.read_text())
+    meta = read_meta(labels_dir.parent)
     return {"length": meta["recordings"]["query"]["frames"], "changes": meta["changes"]["total"]}
 
 
@@ -156,7 +201,13 @@ def _summary(rows: list[dict]) -> dict:
 
 def main(labels_root: Path, pred_root: Path, resolution: int | None = PAPER_RESOLUTION,
          flag_threshold: float = 0.005) -> dict:
-    rows = [score_pair(l, p, resolution, flag_threshold) for l, p in _pairs(Path(labels_root), Path(pred_root))]
+    if resolution is not None and resolution < MIN_RESOLUTION:
+        raise InputError(f"resolution {resolution}: below {MIN_RESOLUTION} the masks collapse and F1 means nothing; "
+                         f"score at {PAPER_RESOLUTION} (the paper's) or natively")
+    if not 0 <= flag_threshold < 1:
+        raise InputError(f"flag threshold {flag_threshold}: a share of the frame, 0 <= t < 1")
+    rows = [score_pair(lab, pred, resolution, flag_threshold) for lab, pred in _pairs(Path(labels_root),
+                                                                                      Path(pred_root))]
     strata = {}
     for key, bins in (("video_length", LENGTH_BINS), ("changes", CHANGE_BINS)):
         for lo, hi, name in bins:
@@ -164,6 +215,18 @@ def main(labels_root: Path, pred_root: Path, resolution: int | None = PAPER_RESO
             if sel:
                 strata[f"{key}: {name}"] = _summary(sel)
     return {"resolution": resolution or "native", "overall": _summary(rows), "strata": strata, "pairs": rows}
+
+
+def _ranges(frames: list[int]) -> str:
+    """[0, 1, 2, 5, 9, 10] → '0-2, 5, 9-10' (at most 8 runs shown)."""
+    runs = []
+    for f in frames:
+        if runs and f == runs[-1][1] + 1:
+            runs[-1][1] = f
+        else:
+            runs.append([f, f])
+    text = ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs[:8])
+    return text + (f", ... ({len(runs) - 8} more runs)" if len(runs) > 8 else "")
 
 
 def table(result: dict) -> str:
@@ -176,6 +239,11 @@ def table(result: dict) -> str:
         name = Path(r["labels"]).parent.name if Path(r["labels"]).name == "gt" else Path(r["labels"]).name
         lines.append(f"{name[:40]:40s} {r['frames']:6d}  {fmt(r['f1'])} {fmt(r['iou'])} {fmt(r['precision'])} "
                      f"{fmt(r['recall'])} {fmt(r['false_alarm_rate'])} {fmt(r['flag_hit_rate'])}")
+    for r in result["pairs"]:
+        if r["frames"] < r["labelled_frames"]:
+            lines.append(f"  {Path(r['pred']).name}: scored the {r['frames']} of {r['labelled_frames']} labelled "
+                         f"frames "
+                         f"that have predictions (frames {_ranges(r['scored_frames'])})")
     o = result["overall"]
     lines.append(f"{'overall (mean over pairs)':40s} {o['pairs']:6d}  {fmt(o['f1'])} {fmt(o['iou'])} "
                  f"{fmt(o['precision'])} {fmt(o['recall'])} {fmt(o['false_alarm_rate'])} {fmt(o['flag_hit_rate'])}")

@@ -110,7 +110,8 @@ def test_cli_match_on_real_tum_frames(tmp_path, capsys, real_data):
     for k, f in enumerate(frames):
         os.symlink(f, tmp_path / ("even" if k % 2 == 0 else "odd") / f.name)
     assert cli(["-q", "match", "--query", str(tmp_path / "odd"), "--target", str(tmp_path / "even"),
-                "--out", str(tmp_path / "out"), "--json", "--reconstruct", "--intrinsics", "535.4,539.2,320.1,247.6"]) == 0
+                "--out", str(tmp_path / "out"), "--json", "--reconstruct", "--intrinsics",
+                "535.4,539.2,320.1,247.6"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rows = result["matches"]
     rec = result["reconstruction"]
@@ -128,6 +129,8 @@ def test_recordings_of_different_sizes_are_refused(tmp_path, capsys):
     for name, size in (("a", (64, 48)), ("b", (80, 60))):
         (tmp_path / name).mkdir()
         for i in range(3):
-            cv2.imwrite(str(tmp_path / name / f"{i}.png"), np.random.default_rng(i).integers(0, 255, (*size[::-1], 3), np.uint8))
-    assert cli(["-q", "match", "--query", str(tmp_path / "a"), "--target", str(tmp_path / "b"), "--out", str(tmp_path / "o")]) == 2
+            cv2.imwrite(str(tmp_path / name / f"{i}.png"), np.random.default_rng(i).integers(0, 255, (*size[::-1], 3),
+                                                                                             np.uint8))
+    assert cli(["-q", "match", "--query", str(tmp_path / "a"), "--target", str(tmp_path / "b"), "--out",
+                str(tmp_path / "o")]) == 2
     assert "different working sizes" in capsys.readouterr().err

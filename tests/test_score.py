@@ -47,7 +47,8 @@ def test_perfect_and_shifted_predictions(video_pair, tmp_path):
     assert o["f1"] == pytest.approx(1.0) and o["iou"] == 1.0 and o["precision"] == 1.0 and o["recall"] == 1.0
     if perfect["pairs"][0]["empty_label_frames"]:
         assert o["false_alarm_rate"] == 0.0
-    assert perfect["pairs"][0]["video_length"] == json.loads((video_pair / "meta.json").read_text())["recordings"]["query"]["frames"]
+    meta = json.loads((video_pair / "meta.json").read_text())
+    assert perfect["pairs"][0]["video_length"] == meta["recordings"]["query"]["frames"]
     shifted = score.main(video_pair, _predict(labels, tmp_path / "shifted", lambda m, f: np.roll(m, 6, 1)))
     assert shifted["overall"]["f1"] < 0.95
     empty = score.main(video_pair, _predict(labels, tmp_path / "empty", lambda m, f: np.zeros_like(m)))

@@ -59,7 +59,8 @@ def test_sam1_resize_normalise_and_pad(models):
     assert emb.shape == (256, 64, 64)
     expected = (np.array([200, 100, 50]) - SAM_MEAN) / SAM_STD
     rows = int(H * 1024 / W + 0.5)  # 683 resized rows; 16-px cells: 42 full, 1 partial, rest padding
-    np.testing.assert_allclose(emb[:3, : rows // 16, :], expected[:, None, None] * np.ones((1, rows // 16, 64)), atol=1e-4)
+    np.testing.assert_allclose(emb[:3, : rows // 16, :], expected[:, None, None] * np.ones((1, rows // 16, 64)),
+                               atol=1e-4)
     np.testing.assert_allclose(emb[:3, rows // 16 + 1:, :], 0, atol=1e-6)
     np.testing.assert_allclose(emb[:3, rows // 16, 0], expected * (rows % 16) / 16, atol=1e-3)
 
@@ -128,7 +129,8 @@ def test_sam2_stretch_normalisation(models):
 
 def test_sam2_batch_of_prompts_coordinates_padding_and_selection(models):
     p = _predictor(models["sam2"])
-    prompts = [Prompt(points=[[150, 50]], labels=[1]), Prompt(points=[[30, 150], [200, 20]], labels=[1, 0], box=[10, 10, 90, 190])]
+    prompts = [Prompt(points=[[150, 50]], labels=[1]), Prompt(points=[[30, 150], [200, 20]], labels=[1, 0],
+                                                              box=[10, 10, 90, 190])]
     multi = p.predict_batch(prompts)
     feeds = p.model.decoder.feeds[-1]
     assert feeds["point_coords"].shape == (2, 4, 2)

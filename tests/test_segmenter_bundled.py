@@ -1,10 +1,8 @@
 """The bundled segmenter: trained by the project's own command, run through the SAM v1 adapter."""
 
 import json
-from pathlib import Path
 
 import numpy as np
-import pytest
 
 from annotator.cli import main as cli
 from annotator.segment import Predictor, data, evaluate, train

@@ -116,7 +116,8 @@ def _reproject(pair, scene, src_rec, i, dst_rec, j, frames_src, frames_dst, chan
     depth_j = _depth(pair, dst_rec, j)
     inst_j = _instance(pair, dst_rec, j)
     # visible in j (not occluded): depth agrees, same surface
-    visible = (np.abs(depth_j[y[idx], x[idx]] - z[idx]) < 0.01 * z[idx]) & (inst_j[y[idx], x[idx]] == inst_i.ravel()[idx])
+    visible = ((np.abs(depth_j[y[idx], x[idx]] - z[idx]) < 0.01 * z[idx])
+               & (inst_j[y[idx], x[idx]] == inst_i.ravel()[idx]))
     idx = idx[visible]
     # bilinear colour at the exact projected position
     u, v = uv[idx, 0], uv[idx, 1]

@@ -90,7 +90,8 @@ def test_cli_lists_subcommands_and_generates(tmp_path, capsys):
     help_text = capsys.readouterr().out
     for sub in ("synth", "ingest", "export-paper", "bench"):
         assert sub in help_text
-    assert cli(["-q", "synth", "--out", str(tmp_path), "--frames", "3-4", "--changes", "2-3", "--format", "frames"]) == 0
+    assert cli(["-q", "synth", "--out", str(tmp_path), "--frames", "3-4", "--changes", "2-3", "--format",
+                "frames"]) == 0
     meta = load_meta(tmp_path / "pair_0000")
     assert meta["conf"]["frames"] == [3, 4] and 2 <= meta["changes"]["total"] <= 3
     assert cli(["-q", "export-paper", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 2

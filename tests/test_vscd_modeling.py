@@ -136,8 +136,10 @@ def test_ablation_switches_set_the_fusion_weights_and_candidates(tiny_net, monke
     ref, query = torch.randn(6, 3, 64, 64), torch.randn(3, 3, 64, 64)
     runs = {}
     with torch.no_grad():
-        for name, sw in {"full": Switches(), "top1": Switches(top1_only=True), "no_cf": Switches(frame_confidence=False),
-                         "no_csp": Switches(patch_confidence=False), "no_token": Switches(alignment_token=False)}.items():
+        for name, sw in {"full": Switches(), "top1": Switches(top1_only=True),
+                         "no_cf": Switches(frame_confidence=False),
+                         "no_csp": Switches(patch_confidence=False),
+                         "no_token": Switches(alignment_token=False)}.items():
             net.switches = sw
             out = net(ref, query)
             runs[name] = (out, seen["weight"], seen["index"])

@@ -10,7 +10,6 @@ import torch
 
 from annotator.cli import main as cli
 from annotator.errors import InputError
-from annotator.io.labels import LabelSet
 from vscd_model import data, train
 from vscd_model.baseline import ImageDifferenceBaseline
 from vscd_model.build import load_model
@@ -28,7 +27,8 @@ def smoke_model(tmp_path_factory):
 def test_smoke_training_keeps_the_best_validation_checkpoint(smoke_model):
     folder, info = smoke_model
     assert info["best_val_f1"] == max(h["val_f1"] for h in info["history"])
-    assert {s["seed"] for s in info["splits"].values()} == {data.SPLITS["train-default"][0], data.SPLITS["val-default"][0]}
+    assert {s["seed"] for s in info["splits"].values()} == {data.SPLITS["train-default"][0],
+                                                            data.SPLITS["val-default"][0]}
     model, card = load_model(folder)
     assert card["model"]["encoder"]["input_size"] == 64
     assert not model.training
@@ -204,7 +204,8 @@ def test_frozen_segmenter_encoder_is_the_segmenters_own_and_trains_from_cached_t
     big = torch.nn.functional.interpolate(x, size=(1024, 1024), mode="bilinear", align_corners=False).numpy()
     (reference,) = full.run(None, {"images": big})
     assert np.allclose(enc(x).numpy(), reference[:, :128], atol=1e-4)  # the semantic stride-16 channels
-    assert SegmenterEncoder(tmp_path / "enc.onnx", input_size=64, scale=2)(torch.randn(3, 3, 64, 64)).shape == (3, 128, 8, 8)
+    assert SegmenterEncoder(tmp_path / "enc.onnx", input_size=64,
+                            scale=2)(torch.randn(3, 3, 64, 64)).shape == (3, 128, 8, 8)
 
     info = train.main(train.confs["smoke-segmenter"], tmp_path / "model", tmp_path / "cache", progress=False)
     assert (tmp_path / "model" / "encoder.onnx").is_file()
@@ -251,7 +252,8 @@ def test_exact_token_flow_carries_reference_pixels_onto_the_query(video_pair, tm
     qs = np.arange(0, len(query), 6)
     rs = overlap[qs].argmax(1)
     flow, valid = data.token_flow(geometry, qs, rs, grid)
-    small = lambda f: torch.from_numpy(cv2.resize(f, (grid, grid), interpolation=cv2.INTER_AREA).astype(np.float32))  # noqa: E731
+    small = lambda f: torch.from_numpy(  # noqa: E731
+        cv2.resize(f, (grid, grid), interpolation=cv2.INTER_AREA).astype(np.float32))
     for n, (q, r) in enumerate(zip(qs, rs)):
         v = valid[n]
         assert v.mean() > 0.3

@@ -4,7 +4,6 @@ to homography, and the COLMAP reconstruction against ground-truth poses."""
 import json
 
 import numpy as np
-import pytest
 
 from annotator.geometry import PinholeCamera, look_at, project
 from annotator.matching import pipeline
@@ -50,7 +49,8 @@ def _orbit(angle_deg: float, radius: float = 1.0, height: float = 0.6) -> np.nda
 def test_visual_hull_of_a_box_projects_close_to_its_true_silhouette():
     """Masks from views 60° and more apart carve the cube; in a new distant view the hull's
     projection matches the exact silhouette, where a plane-induced warp does not."""
-    views = {"auxiliary": {i: _orbit(a) for i, a in enumerate([0, 60, 120, 200, 280])}, "query": {0: _orbit(160, 0.9, 0.9)}}
+    views = {"auxiliary": {i: _orbit(a) for i, a in enumerate([0, 60, 120, 200, 280])},
+             "query": {0: _orbit(160, 0.9, 0.9)}}
     model, points = _cube_model(views)
     conf = colmap.confs["default"]
     hull_views = [("auxiliary", f, None, _cube_mask(T)) for f, T in views["auxiliary"].items()]
@@ -70,7 +70,7 @@ def test_visual_hull_of_a_box_projects_close_to_its_true_silhouette():
 
 def test_plane_induced_homography_is_exact_for_a_planar_object():
     views = {"auxiliary": {0: _orbit(0)}, "query": {0: _orbit(40, 1.2, 0.8)}}
-    lo, hi = CUBE_LO.copy(), CUBE_HI.copy()
+    hi = CUBE_HI.copy()
     model, points = _cube_model(views)
     top = points[points[:, 2] == hi[2]]  # a flat square: the cube's top face
     model.points = top
@@ -89,7 +89,8 @@ def test_auto_falls_back_to_homography_when_the_model_failed():
     mask = np.zeros((240, 320), bool)
     mask[100:140, 150:200] = True
     failed = Model3D(False, "only 20% of the keyframes registered")
-    out = auto.object_warps(colmap.confs["default"], kp_t, kp_q, matches, 0, mask, 0, (320, 240), failed, "auxiliary", [])
+    out = auto.object_warps(colmap.confs["default"], kp_t, kp_q, matches, 0, mask, 0, (320, 240), failed, "auxiliary",
+                            [])
     assert not out["colmap-plane"].reliable and "20%" in out["colmap-plane"].reason
     assert out["auto"].reliable and out["auto"].reason.startswith("homography-local")
     shifted = np.roll(np.roll(mask, 6, 1), -4, 0)
@@ -121,5 +122,30 @@ def test_reconstruction_of_a_generated_pair_matches_ground_truth(tmp_path):
                 errors.append(np.degrees(np.arccos(np.clip((np.trace(est @ true.T) - 1) / 2, -1, 1))))
         assert len(errors) >= 0.9 * len(m.matches[target]) and np.median(errors) < 0.5
     reg = sorted(model.poses["query"])
-    again = colmap.reconstruct(colmap.confs["default"], m, tmp_path, None)  # reused from the cache
-    assert sorted(again.poses["query"]) == reg
+    again = colmap.reconstruct(colmap.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
+    assert sorted(again.poses["query"]) == reg  # reused from the cache
+
+
+def test_reconstruction_is_deterministic_and_keyed(tmp_path):
+    """Two fresh reconstructions from the same caches register the same frames with the same
+    poses and camera; changed intrinsics invalidate the cached model (reconstructed anew)."""
+    from pathlib import Path
+
+    pair = Path(__file__).parent.parent / "examples" / "pair_0000"
+    recs = {r: pair / f"{r}.mp4" for r in ("query", "auxiliary")}
+    m = pipeline.main(pipeline.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
+    conf = dict(colmap.confs["default"], keyframes=16)
+    first = colmap.reconstruct(conf, m, tmp_path / "first")
+    second = colmap.reconstruct(conf, m, tmp_path / "second")
+    assert first.ok, first.reason
+    assert {r: sorted(p) for r, p in first.poses.items()} == {r: sorted(p) for r, p in second.poses.items()}
+    assert first.camera.to_dict() == second.camera.to_dict()
+    for rec, poses in first.poses.items():
+        for i, T in poses.items():
+            np.testing.assert_allclose(T, second.poses[rec][i], atol=1e-9)
+    stamp = (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns
+    assert colmap.reconstruct(conf, m, tmp_path / "first").camera.to_dict() == first.camera.to_dict()
+    assert (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns == stamp  # reused
+    fixed = PinholeCamera(250.0, 250.0, 159.5, 119.5, *m.frames["query"].size)
+    rebuilt = colmap.reconstruct(conf, m, tmp_path / "first", fixed)
+    assert rebuilt.camera.fx == 250.0 and (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns != stamp

@@ -56,3 +56,10 @@ def main(model: str, ref: Path, query: Path, keyframes: int = 32, repeats: int =
 
 if __name__ == "__main__":
     print(json.dumps(measure(**json.loads(sys.argv[1]))))
+
+
+def table(res: dict) -> str:
+    return (f"{res['keyframes']} keyframes per video at {res['frame_size'][0]}x{res['frame_size'][1]}, "
+            f"{res['threads']} threads: prediction {res['predict_median_s']:.2f} s (first call "
+            f"{res['predict_first_s']:.2f} s), keyframe decoding {res['decode_s']:.2f} s, peak memory "
+            f"{res['peak_rss_mb'] / 1024:.2f} GB")

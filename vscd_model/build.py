@@ -38,7 +38,8 @@ def build_encoder(spec: dict, root: Path | None = None) -> torch.nn.Module:
 
 
 def build_model(model_conf: dict, switches: Switches = Switches(), root: Path | None = None) -> VSCDNet:
-    return VSCDNet(build_encoder(model_conf["encoder"], root), HeadConf.from_dict(model_conf.get("heads", {})), switches)
+    return VSCDNet(build_encoder(model_conf["encoder"], root), HeadConf.from_dict(model_conf.get("heads", {})),
+                   switches)
 
 
 def trainable_state(model: VSCDNet) -> dict:
@@ -55,13 +56,19 @@ def model_dir(spec: str | Path) -> Path:
     return BUNDLED_DIR if str(spec) == "bundled" else Path(spec)
 
 
-def load_model(spec: str | Path = "bundled", switches: Switches = Switches()) -> tuple[VSCDNet, dict]:
-    """The model in eval mode and its model.json."""
+def require_model_folder(spec: str | Path) -> Path:
+    """The model folder ``spec`` names, refused at once when it lacks model.json or weights.pt."""
     root = model_dir(spec)
-    card, weights = root / CARD, root / WEIGHTS
-    if not card.is_file() or not weights.is_file():
+    if not (root / CARD).is_file() or not (root / WEIGHTS).is_file():
         raise InputError(f"{root}: not a VSCDNet model folder (needs {CARD} and {WEIGHTS}); pass 'bundled' or "
                          "a folder written by 'annotate train model'")
+    return root
+
+
+def load_model(spec: str | Path = "bundled", switches: Switches = Switches()) -> tuple[VSCDNet, dict]:
+    """The model in eval mode and its model.json."""
+    root = require_model_folder(spec)
+    card, weights = root / CARD, root / WEIGHTS
     try:
         info = json.loads(card.read_text())
         model = build_model(info["model"], switches, root)
@@ -70,7 +77,8 @@ def load_model(spec: str | Path = "bundled", switches: Switches = Switches()) ->
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise InputError(f"{weights}: not a readable weights file ({type(e).__name__}); retrain or re-copy it") from None
+        raise InputError(f"{weights}: not a readable weights file ({type(e).__name__}); "
+                         "retrain or re-copy it") from None
     expected = trainable_state(model)
     missing = sorted(set(expected) - set(state))
     wrong = sorted(k for k in set(expected) & set(state) if state[k].shape != expected[k].shape)

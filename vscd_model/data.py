@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from annotator.geometry import PinholeCamera, backproject_depth, project
-from annotator.io.atomic import atomic_dir
+from annotator.io.atomic import atomic_dir, atomic_file
 from annotator.io.labels import LabelSet
 from annotator.io.recording import open_recording
 from annotator.matching.groundtruth import depth_map, overlap_matrix
@@ -73,9 +73,8 @@ def pack_geometry(pair: Path, out: Path) -> PairGeometry:
         grids = {rec: np.stack([cv2.resize(depth_map(pair, rec, i), (DEPTH_GRID, DEPTH_GRID),
                                            interpolation=cv2.INTER_NEAREST) for i in range(len(cams[rec]))])
                  for rec in ("reference", "query")}
-        tmp = path.with_name("depth.tmp.npz")
-        np.savez(tmp, ref=grids["reference"].astype(np.float16), query=grids["query"].astype(np.float16))
-        tmp.replace(path)
+        with atomic_file(path) as tmp:
+            np.savez(tmp, ref=grids["reference"].astype(np.float16), query=grids["query"].astype(np.float16))
     depth = np.load(path)
     camera = PinholeCamera.from_dict(cams["camera"]).scaled(DEPTH_GRID, DEPTH_GRID)
     return PairGeometry(camera, np.array(cams["reference"]), np.array(cams["query"]),
@@ -124,7 +123,7 @@ def pack(pair: Path, size: int, cache: Path, encoder=None, encoder_key: str = ""
     if not (out / "ref.npy").is_file():
         labels = LabelSet.open(pair / "gt")
         query = read_frames(pair / "query.mp4")
-        with atomic_dir(out) as tmp:
+        with atomic_dir(out, "pack") as tmp:
             np.save(tmp / "ref.npy", transforms.resize_frames(read_frames(pair / "reference.mp4"), size))
             np.save(tmp / "query.npy", transforms.resize_frames(query, size))
             np.save(tmp / "masks.npy", transforms.resize_masks([labels.mask(f) for f in range(len(query))], size)
@@ -137,9 +136,8 @@ def pack(pair: Path, size: int, cache: Path, encoder=None, encoder_key: str = ""
         for rec in ("ref", "query"):
             path = out / f"{rec}_tokens_{encoder_key}.npy"
             if not path.is_file():
-                tmp = path.with_name(path.stem + ".tmp.npy")
-                np.save(tmp, _tokens(encoder, getattr(packed, rec)))
-                tmp.replace(path)
+                with atomic_file(path) as tmp:
+                    np.save(tmp, _tokens(encoder, getattr(packed, rec)))
             setattr(packed, f"{rec}_tokens", np.load(path))
     return packed
 

@@ -80,13 +80,13 @@ def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool 
 
 def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cache: Path, keyframes: int = 32,
          progress: bool = True) -> dict:
+    net, info = load_model(model)  # a wrong --model is reported before any generating
     check_held_out(model, seed)
     test = generate.main(generate.make_conf(preset), work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed,
                          progress=progress)
     val = data.generate_split(f"val-{preset}", 2 if preset == "hard" else 4, cache, progress=progress)
     tuned = tune_baseline(val, keyframes, work / f"val-{preset}", progress)
     pred_root = work / "pred" / f"{preset}-{seed}"
-    net, info = load_model(model)
     threshold, min_area = mask_settings(info)
     predictor = VSCDPredictor(net)
     base = ImageDifferenceBaseline({"threshold": tuned["threshold"], "min_area": tuned["min_area"]})
@@ -105,7 +105,8 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
     methods = {}
     for name, key in names.items():
         res = score.main(pairs_root, pred_root / key)
-        methods[name] = dict(res["overall"], per_pair_f1=[round(r["f1"], 4) for r in res["pairs"]], strata=res["strata"])
+        methods[name] = dict(res["overall"], per_pair_f1=[round(r["f1"], 4) for r in res["pairs"]],
+                             strata=res["strata"])
     best_base = methods[BASELINE]["f1"]
     return {"preset": preset, "seed": seed, "pairs": len(test), "keyframes": keyframes, "model": str(model),
             "model_calibration": {"threshold": threshold, "min_area": min_area},
@@ -115,7 +116,8 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
 
 
 def table(result: dict) -> str:
-    lines = [f"{result['pairs']} test pairs ({result['preset']}, seed {result['seed']}), {result['keyframes']} keyframes",
+    lines = [f"{result['pairs']} test pairs ({result['preset']}, seed {result['seed']}), "
+             f"{result['keyframes']} keyframes",
              f"{'method':52s} {'F1':>6s} {'IoU':>6s} {'prec':>6s} {'rec':>6s} {'FA':>6s}"]
     fmt = lambda v: f"{v:6.3f}" if v is not None else "     -"  # noqa: E731
     for name, m in result["methods"].items():

@@ -16,10 +16,10 @@ import numpy as np
 from tqdm import tqdm
 
 from annotator.errors import InputError
-from annotator.ingest import keyframe_indices
-from annotator.io.atomic import atomic_dir, write_image, write_json
+from annotator.ingest import keyframes_within
+from annotator.io.atomic import atomic_dir, check_replaceable, write_image, write_json
 from annotator.io.labels import frame_name
-from annotator.io.recording import open_recording
+from annotator.io.recording import fingerprint, open_recording
 from vscd_model.build import load_model, mask_settings
 from vscd_model.postprocess import binarize
 from vscd_model.predictor import VSCDPredictor
@@ -43,7 +43,7 @@ def read_keyframes(path: Path, count: int, frames: list[int] | None = None) -> t
     pool = frames if frames is not None else list(range(rec.num_frames))
     if not pool:
         raise InputError(f"{path}: has no frames to predict")
-    idx = [pool[i] for i in keyframe_indices(len(pool), count)]
+    idx = [pool[i] for i in keyframes_within(len(pool), count)]
     images = dict(rec.frames(sorted(set(idx))))
     return idx, [images[i] for i in idx]
 
@@ -67,7 +67,9 @@ def _write_frame(out: Path, frame: int, prob: np.ndarray, threshold: float, min_
 
 
 def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bundled", all_frames: bool = False,
-         progress: bool = True) -> dict:
+         progress: bool = True, force: bool = False) -> dict:
+    """Predict and write ``out`` (replacing only an earlier prediction folder, unless ``force``)."""
+    check_replaceable(out, "predict", force)
     net, info = load_model(model)
     threshold, min_area = mask_settings(info)
     threshold = threshold if conf["threshold"] is None else conf["threshold"]
@@ -75,7 +77,7 @@ def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bun
     predictor = VSCDPredictor(net, conf["chunk"])
     pred = predict_pair(predictor, Path(ref), Path(query), conf["keyframes"], progress=progress)
     rows = {}
-    with atomic_dir(Path(out)) as tmp:
+    with atomic_dir(Path(out), "predict", force) as tmp:
         (tmp / "prob").mkdir()
         (tmp / "masks").mkdir()
         for f, p, b, c in zip(pred.query_frames, pred.probs, pred.best_ref, pred.candidates):
@@ -95,6 +97,7 @@ def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bun
                     rows[f] = {"frame": f, "keyframe": False, "from_keyframe": int(keys[k]),
                                "changed_share": _write_frame(tmp, f, p, threshold, min_area)}
         summary = {"model": str(model), "model_card": info.get("model"), "reference": str(ref), "query": str(query),
+                   "query_fingerprint": fingerprint(query),
                    "keyframes": conf["keyframes"], "threshold": threshold, "min_area": min_area,
                    "reference_keyframes": pred.ref_frames, "query_keyframes": pred.query_frames,
                    "frames": [rows[f] for f in sorted(rows)]}

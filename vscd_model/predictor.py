@@ -53,7 +53,8 @@ class VSCDPredictor:
         return np.stack(probs)
 
     @torch.inference_mode()
-    def predict(self, ref_frames: list[np.ndarray], query_frames: list[np.ndarray], progress=None) -> KeyframePrediction:
+    def predict(self, ref_frames: list[np.ndarray], query_frames: list[np.ndarray],
+                progress=None) -> KeyframePrediction:
         """Change probabilities for every query keyframe against the reference keyframes."""
         frame_size = query_frames[0].shape[1::-1]
         ref = transforms.resize_frames(ref_frames, self.size)

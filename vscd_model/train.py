@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from annotator.errors import InputError
-from annotator.io.atomic import write_json
+from annotator.io.atomic import atomic_file, write_json
 from annotator.score import paper_f1
 from annotator.segment.onnx_models import BUNDLED_DIR as SEGMENTER_DIR
 from vscd_model import data, transforms
@@ -53,6 +53,19 @@ confs = {
 }
 confs["smoke-segmenter"] = dict(confs["smoke"], model={"encoder": dict(SEGMENTER_ENCODER, input_size=64),
                                                        "heads": BUNDLED_HEADS})
+
+
+def make_conf(name: str, encoder: str = "small", sam_checkpoint: Path | None = None, input_size: int | None = None,
+              iters: int | None = None, lr: float | None = None) -> dict:
+    """A named conf with the frame encoder and the step count / learning rate overridden."""
+    conf = confs[name]
+    if encoder == "sam_vit_b":
+        if not sam_checkpoint:
+            raise InputError("--encoder sam_vit_b needs --sam-checkpoint PATH (sam_vit_b_01ec64.pth)")
+        enc = {"name": "sam_vit_b", "checkpoint": str(Path(sam_checkpoint).resolve()), "input_size": input_size or 1024}
+        # SAM's tokens sit at stride 16: one more x2 decoder step, so the default widths (halving per step)
+        conf = dict(conf, model={"encoder": enc, "heads": dict(conf["model"]["heads"], decoder_widths=None)})
+    return dict(conf, **{k: v for k, v in (("iters", iters), ("lr", lr)) if v is not None})
 
 
 def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -225,7 +238,8 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     calibration = validate(model, val, conf["val_keyframes"])
     info = {
         "model": conf["model"], "keyframes": conf["val_keyframes"],
-        "threshold": calibration["threshold"], "min_area": calibration["min_area"], "val_f1": round(calibration["f1"], 4),
+        "threshold": calibration["threshold"], "min_area": calibration["min_area"], "val_f1": round(calibration["f1"],
+                                                                                                    4),
         "val_flow_epe": calibration["flow_epe"], "val_no_flow_epe": calibration["no_flow_epe"],
         "val_prior_flow_epe": calibration["prior_flow_epe"],
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
@@ -238,8 +252,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     }
     if previous is not None:
         info["continued_from"] = {k: previous[k] for k in ("train", "history", "train_seconds") if k in previous}
-    tmp = out_dir / (WEIGHTS + ".tmp")
-    torch.save(best_state, tmp)
-    tmp.replace(out_dir / WEIGHTS)
+    with atomic_file(out_dir / WEIGHTS) as tmp:
+        torch.save(best_state, tmp)
     write_json(out_dir / CARD, info)
     return info

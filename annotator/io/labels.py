@@ -12,7 +12,6 @@ Frame numbers are indices into the query recording as given (before any sampling
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 from annotator.errors import InputError
-from annotator.io.atomic import write_image, write_json
+from annotator.io.atomic import atomic_file, write_image, write_json
 
 LABELS_VERSION = 1
 
@@ -64,9 +63,8 @@ class LabelWriter:
         img = Image.fromarray(ids, mode="P")
         img.putpalette(self._palette)
         path = self.out / "instances" / f"{name}.png"
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
-        img.save(tmp)
-        os.replace(tmp, path)
+        with atomic_file(path) as tmp:
+            img.save(tmp)
         present, counts = np.unique(ids[ids > 0], return_counts=True)
         self.frames.append({"frame": int(frame), "name": name,
                             "objects": {str(int(i)): int(c) for i, c in zip(present, counts)}})

@@ -3,6 +3,8 @@ interface. Frames are streamed in order; a whole video is never held in memory."
 
 from __future__ import annotations
 
+import hashlib
+import os
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Iterator
@@ -136,8 +138,29 @@ def open_recording(path: str | Path, fps: float | None = None) -> Recording:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
+    if not os.access(path, os.R_OK | (os.X_OK if path.is_dir() else 0)):
+        raise InputError(f"{path}: permission denied (not readable); make it readable for you, e.g. chmod u+r")
     if path.is_dir():
         return ImageFolderRecording(path, fps)
     if path.suffix.lower() in IMAGE_EXTENSIONS:
         raise InputError(f"{path}: a single image is not a recording; pass its folder or a video")
     return VideoRecording(path)
+
+
+def fingerprint(path: str | Path) -> str:
+    """Identifies a recording's content cheaply (size and the first and last MiB of a video; the
+    names and sizes of a folder's images), wherever it was moved or copied to."""
+    path = Path(path)
+    h = hashlib.sha1()
+    if path.is_dir():
+        for p in sorted(path.iterdir()):
+            if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS:
+                h.update(f"{p.name}:{p.stat().st_size};".encode())
+    else:
+        size = path.stat().st_size
+        h.update(str(size).encode())
+        with open(path, "rb") as f:
+            h.update(f.read(1 << 20))
+            f.seek(max(0, size - (1 << 20)))
+            h.update(f.read(1 << 20))
+    return h.hexdigest()

@@ -3,7 +3,6 @@ for growing recordings (generated at the given size), to show the growth is abou
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -11,6 +10,7 @@ from annotator import ingest
 from annotator.geometry import PinholeCamera
 from annotator.matching import features, frames, pipeline, retrieval
 from annotator.matching.pipeline import MatchedRecordings
+from annotator.io.pairs import read_meta
 from annotator.synth import generate
 from annotator.warps import colmap
 from annotator.warps import homography as hg
@@ -22,7 +22,7 @@ def main(lengths: list[int], size: list[int], seed: int, work: Path, progress: b
     for n in lengths:
         synth = generate.make_conf("default", size=size, frames=[n, n], format="frames")
         (pair,) = generate.main(synth, work / f"pairs_{n}", pairs=1, seed=seed, progress=progress)
-        meta = json.loads((pair / "meta.json").read_text())
+        meta = read_meta(pair)
         out = work / f"bench_{n}_{time.time_ns()}"  # fresh caches: every stage is timed cold
         fs = {r: ingest.main(conf["ingest"], pair / r, out, name=r, progress=False)
               for r in ("query", "auxiliary", "reference")}
@@ -54,3 +54,8 @@ def main(lengths: list[int], size: list[int], seed: int, work: Path, progress: b
                      "colmap_seconds": round(t["colmap"], 1), "colmap": model.reason,
                      "verifications_per_query_frame": round(len(ver.cache) / n, 2)})
     return rows
+
+
+def table(rows: list[dict]) -> str:
+    return "\n".join(f"{row['frames_per_recording']} frames/recording: "
+                     + ", ".join(f"{k} {v:.1f} ms/frame" for k, v in row["ms_per_query_frame"].items()) for row in rows)

@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ from annotator.geometry import PinholeCamera
 from annotator.matching import groundtruth, pipeline
 from annotator.matching.groundtruth import instance_map
 from annotator.metrics import iou
+from annotator.io.pairs import read_meta
 from annotator.warps import auto, colmap
 
 MODES = ("homography-global", "homography-local", "colmap-plane", "colmap-hull", "auto")
@@ -28,7 +28,7 @@ MIN_PIXELS = 100
 
 
 def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
-    meta = json.loads((pair / "meta.json").read_text())
+    meta = read_meta(pair)
     recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
     conf = pipeline.confs["default"]
     if meta["size"][0] > conf["ingest"]["max_side"]:
@@ -68,8 +68,10 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
                                      if model.registered(r, j) and (maps[j] == oid).sum() >= MIN_PIXELS]
                 views = views_of[oid]
                 vm = m.verifiers[target](fm.query, src)
-                warps = auto.object_warps(colmap.confs["default"], kps_t.keypoints(src), m.features["query"].keypoints(fm.query),
-                                          vm.matches[:, ::-1], src, inst_t[src] == oid, fm.query, size, model, target, views)
+                warps = auto.object_warps(colmap.confs["default"], kps_t.keypoints(src),
+                                          m.features["query"].keypoints(fm.query),
+                                          vm.matches[:, ::-1], src, inst_t[src] == oid, fm.query, size, model, target,
+                                          views)
                 kind = "planar" if shape[oid] == "flat" else "non_planar"
                 for mode, w in warps.items():
                     ious[mode][kind].append(iou(w.mask, q_mask) if w.mask is not None else 0.0)
@@ -102,3 +104,14 @@ def summarise(results: list[dict]) -> dict:
 def main(pairs: list[Path], work: Path, progress: bool = True) -> dict:
     results = [evaluate_pair(p, work / p.name) for p in tqdm(pairs, desc="evaluate matching", disable=not progress)]
     return {"pairs": len(pairs), **summarise(results)}
+
+
+def table(result: dict) -> str:
+    lines = []
+    for target, acc in result["match_accuracy"].items():
+        lines.append(f"query -> {target}: match accuracy {acc:.3f} (flagged {result['flagged'][target]:.1%})")
+        for mode, kinds in result["warp_iou"][target].items():
+            cells = [f"{k} n={v['n']}" + (f" median {v['median']:.3f} p10 {v['p10']:.3f}" if v["n"] else "")
+                     for k, v in kinds.items()]
+            lines.append(f"  {mode:18s} " + " | ".join(cells))
+    return "\n".join(lines)

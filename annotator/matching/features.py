@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.errors import CACHE_ERRORS, warn
 from annotator.ingest import FrameSet
 from annotator.io.atomic import atomic_dir, write_json
 
@@ -63,15 +64,19 @@ class FeatureSet:
 def main(conf: dict, frames: FrameSet, out_dir: Path, progress: bool = True) -> FeatureSet:
     root = Path(out_dir) / "features" / frames.name
     key = {"conf": conf, "frames": json.loads((frames.root / "index.json").read_text())["key"]}
-    if (root / "index.json").is_file() and json.loads((root / "index.json").read_text()) == key:
-        return FeatureSet.load(root)
+    if (root / "index.json").is_file():
+        try:
+            if json.loads((root / "index.json").read_text()) == key:
+                return FeatureSet.load(root)
+        except CACHE_ERRORS:
+            warn(f"{root}: corrupt feature cache; extracting again")
     kps, descs, offsets = [], [], [0]
     for i in tqdm(range(len(frames)), desc=f"features {frames.name}", disable=not progress, leave=False):
         k, d = extract(conf, frames.image(i))
         kps.append(k)
         descs.append(d.astype(np.float16))
         offsets.append(offsets[-1] + len(k))
-    with atomic_dir(root) as tmp:
+    with atomic_dir(root, "features") as tmp:
         np.save(tmp / "keypoints.npy", np.concatenate(kps) if kps else np.zeros((0, 2), np.float32))
         np.save(tmp / "descriptors.npy", np.concatenate(descs) if descs else np.zeros((0, 128), np.float16))
         np.save(tmp / "offsets.npy", np.array(offsets, np.int64))

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from annotator.errors import CACHE_ERRORS, warn
 from annotator.io.atomic import write_json
 from annotator.matching import align, match, retrieval
 from annotator.matching.features import FeatureSet
@@ -46,7 +47,8 @@ class PairVerifier:
     def __call__(self, i: int, j: int) -> match.VerifiedMatches:
         if (i, j) not in self.cache:
             m = match.match_descriptors(self.conf, self.query.descriptors(i), self.target.descriptors(j))
-            self.cache[(i, j)] = match.verify(self.conf, self.query.keypoints(i), self.target.keypoints(j), m, self.size)
+            self.cache[(i, j)] = match.verify(self.conf, self.query.keypoints(i), self.target.keypoints(j), m,
+                                              self.size)
         return self.cache[(i, j)]
 
 
@@ -93,7 +95,12 @@ def save(matches: list[FrameMatch], path: Path, key: dict) -> None:
 def load(path: Path, key: dict) -> list[FrameMatch] | None:
     if not path.is_file():
         return None
-    d = json.loads(path.read_text())
-    if d.get("key") != key:
+    try:
+        d = json.loads(path.read_text())
+        if d.get("key") != key:
+            return None
+        return [FrameMatch(**{**m, "candidates": {int(k): v for k,
+                                                  v in m["candidates"].items()}}) for m in d["matches"]]
+    except CACHE_ERRORS:
+        warn(f"{path}: corrupt match cache; matching again")
         return None
-    return [FrameMatch(**{**m, "candidates": {int(k): v for k, v in m["candidates"].items()}}) for m in d["matches"]]

@@ -36,7 +36,8 @@ class VerifiedMatches:
         return int(self.inliers.sum())
 
 
-def verify(conf: dict, kp0: np.ndarray, kp1: np.ndarray, matches: np.ndarray, image_size: tuple[int, int]) -> VerifiedMatches:
+def verify(conf: dict, kp0: np.ndarray, kp1: np.ndarray, matches: np.ndarray,
+           image_size: tuple[int, int]) -> VerifiedMatches:
     """Fundamental-matrix inliers (threshold scaled to the image size, ``ransac_px`` at 640 px)."""
     if len(matches) < conf["min_matches"]:
         return VerifiedMatches(matches, np.zeros(len(matches), bool))

@@ -34,7 +34,8 @@ class MatchedRecordings:
 def main(conf: dict, recordings: dict[str, Path], out: Path, targets=("auxiliary", "reference"),
          progress: bool = True) -> MatchedRecordings:
     """``recordings`` maps "query" and each target name to a video or folder."""
-    fs = {name: ingest.main(conf["ingest"], path, out, name=name, progress=progress) for name, path in recordings.items()}
+    fs = {name: ingest.main(conf["ingest"], path, out, name=name, progress=progress) for name,
+          path in recordings.items()}
     sizes = {fs[n].size for n in fs}
     if len(sizes) > 1:
         raise InputError(f"recordings have different working sizes {sorted(sizes)}; record them with one camera "
@@ -58,3 +59,17 @@ def main(conf: dict, recordings: dict[str, Path], out: Path, targets=("auxiliary
         matches[target], verifiers[target] = ms, ver
     return MatchedRecordings(fs, feats, matches, verifiers)
 
+
+
+def match_rows(m: MatchedRecordings, target: str) -> list[dict]:
+    """One row per query frame, in source frame numbers: its match in ``target`` and the verdict."""
+    fq, ft = m.frames["query"], m.frames[target]
+    return [{"query_frame": fq.source_indices[fm.query], "target_frame": ft.source_indices[fm.target],
+             "inliers": fm.inliers, "confidence": fm.confidence, "flagged": fm.flagged, "reason": fm.reason,
+             "neighbourhood": [ft.source_indices[j] for j in fm.neighbourhood]} for fm in m.matches[target]]
+
+
+def table(rows: list[dict]) -> str:
+    return "\n".join(f"query {r['query_frame']:5d} -> target {r['target_frame']:5d}  inliers {r['inliers']:4d}  "
+                     f"confidence {r['confidence']:.2f}" + (f"  FLAGGED: {r['reason']}" if r["flagged"] else "")
+                     for r in rows)

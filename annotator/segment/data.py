@@ -207,8 +207,10 @@ class CropSampler:
         gt_full = np.zeros((1024, 1024), bool)
         gt_full[:nh, :nw] = cv2.resize(obj_mask.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
         x0, y0, x1, y1 = bbox(gt_full)
-        cx = int(np.clip(rng.integers(int(x1) - S + 16, int(x0) - 15) if x1 - x0 < S - 32 else (x0 + x1) / 2 - S / 2, 0, 1024 - S))
-        cy = int(np.clip(rng.integers(int(y1) - S + 16, int(y0) - 15) if y1 - y0 < S - 32 else (y0 + y1) / 2 - S / 2, 0, 1024 - S))
+        cx = int(np.clip(rng.integers(int(x1) - S + 16, int(x0) - 15) if x1 - x0 < S - 32 else (x0 + x1) / 2 - S / 2,
+                         0, 1024 - S))
+        cy = int(np.clip(rng.integers(int(y1) - S + 16, int(y0) - 15) if y1 - y0 < S - 32 else (y0 + y1) / 2 - S / 2,
+                         0, 1024 - S))
         image = canvas[cy:cy + S, cx:cx + S].transpose(2, 0, 1)
         gt = gt_full[cy:cy + S, cx:cx + S]
         prompts = [_random_prompt(rng, gt, S // 4) for _ in range(self.prompts)] if gt.any() else []

@@ -91,7 +91,8 @@ def evaluate_synthetic(model: str, seed: int, pairs: int, preset: str, per_recor
         raise InputError("no objects to evaluate in the generated frames; use more --pairs")
     return {"model": str(model), "adapter": predictor.model.name, "preset": preset, "seed": seed, "pairs": pairs,
             "frames": len(embed_s), "objects": len(scores["box"]),
-            "box_iou": round(float(np.mean(scores["box"])), 4), "click1_iou": round(float(np.mean(scores["click1"])), 4),
+            "box_iou": round(float(np.mean(scores["box"])), 4), "click1_iou": round(float(np.mean(scores["click1"])),
+                                                                                    4),
             "click3_iou": round(float(np.mean(scores["click3"])), 4),
             "embed_ms": round(1000 * float(np.mean(embed_s)), 1),
             "prompt_ms": round(1000 * float(np.mean(prompt_s)), 1)}
@@ -124,3 +125,13 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
             cv2.rectangle(vis, (x0, y0), (x1, y1), (255, 255, 0), 1)
             write_image(overlays / f"{obj['room']}_{obj['frame'][:-4]}_{obj['object']}.png", vis)
     return {"objects": rows, "box_iou_mean": round(float(np.mean([r["box_iou"] for r in rows])), 4)}
+
+
+def table(result: dict, preset: str, seed: int, pairs: int) -> str:
+    lines = [f"{result['objects']} objects in {result['frames']} frames ({preset}, seeds {seed}..{seed + pairs - 1}), "
+             f"model {result['model']} ({result['adapter']} adapter)",
+             f"  box IoU {result['box_iou']:.3f}   1 click {result['click1_iou']:.3f}   "
+             f"3 clicks {result['click3_iou']:.3f}",
+             f"  latency: {result['embed_ms']:.1f} ms per embedding, {result['prompt_ms']:.1f} ms per prompt"]
+    lines += [f"  real {row['object']}: box IoU {row['box_iou']:.3f}" for row in result.get("real_objects", [])]
+    return "\n".join(lines)

@@ -36,7 +36,8 @@ class Prompt:
 
     def sam_points(self) -> tuple[np.ndarray, np.ndarray]:
         """Points and labels as SAM encodes them: clicks, then the box as labels 2 and 3."""
-        pts = np.zeros((0, 2), np.float32) if self.points is None else np.asarray(self.points, np.float32).reshape(-1, 2)
+        pts = np.zeros((0, 2), np.float32) if self.points is None else np.asarray(self.points,
+                                                                                  np.float32).reshape(-1, 2)
         lab = np.zeros(0, np.float32) if self.labels is None else np.asarray(self.labels, np.float32).reshape(-1)
         if len(pts) != len(lab):
             raise ValueError(f"{len(pts)} points but {len(lab)} labels")
@@ -98,7 +99,8 @@ class OnnxSegmenter(ABC):
         """One Prediction per prompt (K = 3 with ``multimask``, else 1)."""
 
 
-SAM1_DECODER_INPUTS = {"image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"}
+SAM1_DECODER_INPUTS = {"image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input",
+                       "orig_im_size"}
 SAM1_DECODER_OUTPUTS = {"masks", "iou_predictions", "low_res_masks"}
 SAM2_DECODER_INPUTS = {"image_embed", "high_res_feats_0", "high_res_feats_1", "point_coords", "point_labels",
                        "mask_input", "has_mask_input"}
@@ -126,7 +128,8 @@ class Sam1Onnx(OnnxSegmenter):
 
     def embed(self, image):
         h, w = image.shape[:2]
-        x = self.transform.apply_image_unpadded(image) if self.preprocess_in_graph else self.transform.apply_image(image)
+        apply = self.transform.apply_image_unpadded if self.preprocess_in_graph else self.transform.apply_image
+        x = apply(image)
         (emb,) = self.encoder.run(["image_embeddings"], {self.encoder_input: x})
         return Embedding({"image_embeddings": emb.astype(np.float32)}, (h, w))
 

@@ -9,7 +9,6 @@ the best validation IoU, and exports encoder.onnx / decoder.onnx plus model.json
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from annotator.io.atomic import write_json
+from annotator.io.atomic import atomic_file, write_json
 from annotator.segment import data
 from annotator.segment.export import export
 from annotator.segment.modeling.segmenter import PromptableSegmenter
@@ -39,10 +38,8 @@ def _frames(cache: Path, name: str, seed: int, pairs: int, preset: str, per_rec:
         return data.load_frames(path)
     frames = data.render_frames(seed, pairs, preset, per_rec, progress) if pairs else []
     if frames:
-        cache.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        data.save_frames(frames, tmp)
-        tmp.rename(path)
+        with atomic_file(path) as tmp:
+            data.save_frames(frames, tmp)
     return frames
 
 

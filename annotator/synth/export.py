@@ -12,31 +12,28 @@ its mask file pattern must read ``.png``.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 from tqdm import tqdm
 
-from annotator.errors import InputError
-from annotator.io.atomic import atomic_dir, write_image
+from annotator.io.atomic import atomic_dir, check_replaceable, write_image
 from annotator.io.labels import LabelSet
 from annotator.io.recording import open_recording
+from annotator.io.pairs import find_pairs, read_meta
 
 
-def main(data_dir: Path, out_root: Path, split: str = "test", progress: bool = True) -> list[Path]:
+def main(data_dir: Path, out_root: Path, split: str = "test", progress: bool = True, force: bool = False) -> list[Path]:
     data_dir, out_root = Path(data_dir), Path(out_root)
-    pairs = sorted(p.parent for p in data_dir.glob("*/meta.json"))
-    if (data_dir / "meta.json").is_file():
-        pairs = [data_dir]
-    if not pairs:
-        raise InputError(f"{data_dir}: no generated pairs (no */meta.json); run 'annotate synth' first")
+    pairs = find_pairs(data_dir)
+    for pair in pairs:  # every space is checked before any is written
+        check_replaceable(out_root / split / pair.name, "export-paper", force)
     spaces = []
     for pair in tqdm(pairs, desc="export", disable=not progress):
-        meta = json.loads((pair / "meta.json").read_text())
+        meta = read_meta(pair)
         labels = LabelSet.open(pair / "gt")
         space = out_root / split / f"{pair.name}"
-        with atomic_dir(space) as tmp:
+        with atomic_dir(space, "export-paper", force) as tmp:
             for scene, rec in ((0, "reference"), (1, "query")):
                 folder = tmp / f"scene{scene}_frames"
                 folder.mkdir()

@@ -31,7 +31,8 @@ import numpy as np
 from tqdm import tqdm
 
 from annotator.geometry import PinholeCamera
-from annotator.io.atomic import atomic_dir, write_image, write_json
+from annotator.errors import CACHE_ERRORS, InputError
+from annotator.io.atomic import atomic_dir, check_replaceable, write_image, write_json
 from annotator.io.labels import LabelWriter
 from annotator.synth import nuisance, trajectory
 from annotator.synth.layout import Room, make_room, populate
@@ -194,7 +195,8 @@ def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool)
         recordings[rec] = {"path": writer.path.name, "frames": len(P), "fps": conf["fps"],
                            "lighting": lights[rec].to_dict(), "path_spec": scene.paths[rec].to_dict()}
     labels.close()
-    write_json(gt / "cameras.json", {"camera": camera.to_dict(), "convention": "cam_from_world, OpenCV axes, world z up",
+    write_json(gt / "cameras.json", {"camera": camera.to_dict(),
+                                     "convention": "cam_from_world, OpenCV axes, world z up",
                                      **{rec: poses[rec].round(8).tolist() for rec in RECORDINGS}})
     kinds = list(changed.values())
     relocations = sum(1 for o in room.objects if o.twin is not None) // 2
@@ -209,28 +211,35 @@ def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool)
     }
 
 
-def main(conf: dict, out_dir: Path, pairs: int = 1, seed: int = 0, progress: bool = True) -> list[Path]:
+def _is_done(final: Path, conf: dict, seed: int, index: int) -> bool:
+    try:
+        return json.loads((final / "meta.json").read_text()).get("conf_hash") == _conf_hash(conf, seed, index)
+    except CACHE_ERRORS:
+        return False
+
+
+def main(conf: dict, out_dir: Path, pairs: int = 1, seed: int = 0, progress: bool = True,
+         force: bool = False) -> list[Path]:
     """Generate ``pairs`` pair folders ``out_dir/pair_0000 ...``; existing complete pairs made
-    with the same configuration and seed are kept (a rerun does no work)."""
+    with the same configuration and seed are kept (a rerun does no work). A pair folder that
+    holds anything else (a pair made with other settings, a user's files) is refused before any
+    work, unless ``force``."""
     out_dir = Path(out_dir)
-    done = []
-    for index in range(pairs):
-        final = out_dir / f"pair_{index:04d}"
-        meta_path = final / "meta.json"
-        if meta_path.is_file():
-            try:
-                if json.loads(meta_path.read_text()).get("conf_hash") == _conf_hash(conf, seed, index):
-                    done.append(final)
-                    continue
-            except ValueError:
-                pass
+    finals = [out_dir / f"pair_{index:04d}" for index in range(pairs)]
+    todo = [i for i, final in enumerate(finals) if not _is_done(final, conf, seed, i)]
+    for i in todo:
+        if finals[i].exists() and not force:
+            raise InputError(f"{finals[i]}: holds a pair made with other settings or files 'annotate synth' did not "
+                             "write; give another --out, or add --force to replace it")
+        check_replaceable(finals[i], "synth", force)
+    for index in todo:
+        final = finals[index]
         t0 = time.perf_counter()
-        with atomic_dir(final) as tmp:
+        with atomic_dir(final, "synth", force) as tmp:
             meta = _generate_pair(conf, seed, index, tmp, progress)
             write_json(tmp / "meta.json", meta)
         if progress:
             c = meta["changes"]
             print(f"{final}: {c['total']} changes ({c['appeared']} appeared, {c['disappeared']} disappeared), "
                   f"frames {[r['frames'] for r in meta['recordings'].values()]}, {time.perf_counter() - t0:.1f} s")
-        done.append(final)
-    return done
+    return finals

@@ -192,7 +192,8 @@ def make_room(rng: np.random.Generator) -> Room:
     # furniture along the four walls, leaving the centre free for the cameras
     surfaces: list[Surface] = []
     fid = FURNITURE_ID
-    for wall_k, (length, yaw) in enumerate([(size[0], 0.0), (size[1], np.pi / 2), (size[0], np.pi), (size[1], -np.pi / 2)]):
+    for wall_k, (length, yaw) in enumerate([(size[0], 0.0), (size[1], np.pi / 2), (size[0], np.pi),
+                                            (size[1], -np.pi / 2)]):
         # pieces on the x walls reach into the corners; those on the y walls keep clear of them
         margin = 0.15 if wall_k % 2 == 0 else 1.0
         pos = margin
@@ -263,7 +264,8 @@ def populate(rng: np.random.Generator, conf: dict, rm: Room, seen_by_query, seen
         if spot is None:
             return None
         xy, z = spot
-        obj = SceneObject(next_id, spec["shape"], _object_solid(spec, next_id, xy, z, rng.uniform(0, 2 * np.pi), rm.textures),
+        obj = SceneObject(next_id, spec["shape"], _object_solid(spec, next_id, xy, z, rng.uniform(0, 2 * np.pi),
+                                                                rm.textures),
                           set(states), change)
         rm.objects.append(obj)
         next_id += 1

@@ -56,7 +56,8 @@ class SceneGeometry:
         self.closed = np.array([not s.inside_out for s in solids for _ in s.faces])
         self.texture = np.array([f.texture for f in self.faces], np.int64)
         self.texels_per_m = np.array([f.texels_per_m for f in self.faces], float)
-        self.tint = np.stack([f.tint for f in self.faces]).astype(np.float32) if self.faces else np.zeros((0, 3), np.float32)
+        self.tint = (np.stack([f.tint for f in self.faces]).astype(np.float32) if self.faces
+                     else np.zeros((0, 3), np.float32))
         # inside tests in each face's (u, v) frame: a·p <= b for every edge
         self.edges = []
         for f in self.faces:
@@ -114,6 +115,8 @@ def rasterize(camera: PinholeCamera, cam_from_world: np.ndarray, geometry: Scene
               into: GBuffer | None = None) -> GBuffer:
     """Z-buffer every face of ``geometry`` into ``into`` (a new buffer when None)."""
     buf = GBuffer.empty(camera) if into is None else into
+    if not geometry.faces:  # e.g. no object only in the auxiliary state (a pair without changes)
+        return buf
     geo_index = len(buf.geometries)
     buf.geometries.append(geometry)
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]

@@ -31,7 +31,8 @@ class ObjectWarp:
 
 
 def _from_warp(w: Warp, t_mask: np.ndarray, size) -> ObjectWarp:
-    return ObjectWarp(w.mode, w.warp_mask(t_mask, size) if w.H is not None and w.reliable else None, w.reliable, w.reason)
+    return ObjectWarp(w.mode, w.warp_mask(t_mask, size) if w.H is not None and w.reliable else None, w.reliable,
+                      w.reason)
 
 
 def object_warps(conf: dict, target_kp, query_kp, matches: np.ndarray, t_frame: int, t_mask: np.ndarray,
@@ -78,4 +79,5 @@ def choose(cands: dict[str, ObjectWarp], angle: float | None) -> ObjectWarp:
         c = cands.get(mode)
         if c is not None and c.reliable and c.mask is not None:
             return ObjectWarp("auto", c.mask, True, f"{mode}: {why}; {c.reason}")
-    return ObjectWarp("auto", None, False, "no reliable warp: " + "; ".join(f"{k}: {v.reason}" for k, v in cands.items()))
+    return ObjectWarp("auto", None, False, "no reliable warp: " + "; ".join(f"{k}: {v.reason}" for k,
+                                                                            v in cands.items()))

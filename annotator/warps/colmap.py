@@ -26,8 +26,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from annotator.errors import CACHE_ERRORS, warn
 from annotator.geometry import PinholeCamera, project
-from annotator.io.atomic import write_json
+from annotator.io.atomic import atomic_dir, write_json
 from annotator.matching import match, retrieval
 from annotator.matching.pipeline import MatchedRecordings
 from annotator.warps.homography import Warp
@@ -69,24 +70,40 @@ def _keyframes(n: int, count: int) -> list[int]:
     return sorted(set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()))
 
 
-def reconstruct(conf: dict, m: MatchedRecordings, out: Path, intrinsics: PinholeCamera | None = None) -> Model3D:
+def reconstruct(conf: dict, m: MatchedRecordings, out: Path, intrinsics: PinholeCamera | None = None,
+                verbose: bool = False) -> Model3D:
     """Build (or load from ``out/colmap``) the joint model of all recordings in ``m``; when too
-    few keyframes register, retry once with 1.5x the keyframes and a wider temporal window."""
+    few keyframes register, retry once with 1.5x the keyframes and a wider temporal window.
+    Deterministic for the same inputs (seeded RANSAC and mapper, one mapper thread); the cache is
+    keyed on the settings, the intrinsics and every recording's feature cache. COLMAP's own log
+    lines are shown only when ``verbose``."""
+    import pycolmap
+
     work = Path(out) / "colmap"
+    key = {"conf": conf, "intrinsics": intrinsics.to_dict() if intrinsics else None,
+           "features": {rec: json.loads((f.root / "index.json").read_text()) for rec, f in sorted(m.features.items())}}
     if (work / "model.npz").is_file():
-        return _load(work)
-    model = _reconstruct(conf, m, work, intrinsics)
-    if not model.ok:
-        denser = dict(conf, keyframes=int(1.5 * conf["keyframes"]), temporal_window=conf["temporal_window"] + 2)
-        retry = _reconstruct(denser, m, work, intrinsics)
-        model = retry if retry.ok else Model3D(False, f"{model.reason}; retry with denser keyframes: {retry.reason}")
-    return _save(work, model)
+        try:
+            if json.loads((work / "model.json").read_text()).get("key") == key:
+                return _load(work)
+        except CACHE_ERRORS:
+            warn(f"{work}: corrupt reconstruction cache; reconstructing again")
+    pycolmap.logging.minloglevel = 0 if verbose else 2
+    with atomic_dir(work, "colmap") as tmp:
+        model = _reconstruct(conf, m, tmp / "run", intrinsics)
+        if not model.ok:
+            denser = dict(conf, keyframes=int(1.5 * conf["keyframes"]), temporal_window=conf["temporal_window"] + 2)
+            retry = _reconstruct(denser, m, tmp / "run", intrinsics)
+            model = retry if retry.ok else Model3D(False, f"{model.reason}; retry with denser keyframes: "
+                                                          f"{retry.reason}")
+        _save(tmp, model, key)
+    return model
 
 
 def _reconstruct(conf: dict, m: MatchedRecordings, work: Path, intrinsics: PinholeCamera | None) -> Model3D:
     import pycolmap
 
-    shutil.rmtree(work, ignore_errors=True)
+    shutil.rmtree(work, ignore_errors=True)  # a folder of this run's own temporary output
     (work / "images").mkdir(parents=True)
     names: dict[str, tuple[str, int]] = {}
     for rec, fs in m.frames.items():
@@ -112,13 +129,17 @@ def _reconstruct(conf: dict, m: MatchedRecordings, work: Path, intrinsics: Pinho
     pairs = _pair_list(conf, m, names)
     for a, b in pairs:
         (ra, ia), (rb, ib) = names[a], names[b]
-        mm = match.match_descriptors(match.confs["mnn-ratio"], m.features[ra].descriptors(ia), m.features[rb].descriptors(ib))
+        mm = match.match_descriptors(match.confs["mnn-ratio"], m.features[ra].descriptors(ia),
+                                     m.features[rb].descriptors(ib))
         db.write_matches(ids[a], ids[b], mm.astype(np.uint32))
     db.close()
     (work / "pairs.txt").write_text("\n".join(f"{a} {b}" for a, b in pairs))
-    pycolmap.verify_matches(db_path, work / "pairs.txt")
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    pycolmap.set_random_seed(0)
+    pycolmap.verify_matches(db_path, work / "pairs.txt", verification)
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = 2
+    opts.num_threads = 1  # more threads make the registered set depend on timing
     opts.random_seed = 0
     opts.mapper.abs_pose_min_num_inliers = conf["min_pose_inliers"]
     opts.min_num_matches = conf["min_pose_inliers"]
@@ -131,6 +152,11 @@ def _reconstruct(conf: dict, m: MatchedRecordings, work: Path, intrinsics: Pinho
     share = rec_model.num_reg_images() / len(names)
     if share < conf["min_registered"]:
         return Model3D(False, f"only {share:.0%} of the keyframes registered")
+    registered = {rec for name, (rec, _) in names.items()
+                  if name in {im.name for im in rec_model.images.values() if im.has_pose}}
+    unregistered = sorted(set(m.frames) - registered)
+    if unregistered:
+        return Model3D(False, f"no keyframe of {', '.join(unregistered)} registered")
     model = _convert(rec_model, names, m)
     _register_remaining(conf, rec_model, model, m)
     return model
@@ -223,13 +249,13 @@ def _register_remaining(conf: dict, rec_model, model: Model3D, m: MatchedRecordi
             model.observations[(rec, i)] = (np.concatenate(kp_ids)[inl], np.concatenate(pt_ids)[inl])
 
 
-def _save(work: Path, model: Model3D) -> Model3D:
+def _save(work: Path, model: Model3D, key: dict) -> Model3D:
     obs_keys = [f"{r}/{i}" for (r, i) in model.observations]
     np.savez(work / "model.npz", points=model.points,
              **{f"kp:{k}": v[0] for k, v in zip(obs_keys, model.observations.values())},
              **{f"pt:{k}": v[1] for k, v in zip(obs_keys, model.observations.values())})
     write_json(work / "model.json", {
-        "ok": model.ok, "reason": model.reason, "camera": model.camera.to_dict() if model.camera else None,
+        "key": key, "ok": model.ok, "reason": model.reason, "camera": model.camera.to_dict() if model.camera else None,
         "poses": {rec: {str(i): T.tolist() for i, T in d.items()} for rec, d in model.poses.items()}})
     return model
 
@@ -263,7 +289,8 @@ def plane_warp(conf: dict, model: Model3D, target: str, t_frame: int, t_keypoint
         ids = np.unique(model.object_points(target, t_frame, t_keypoints, grown))
         support = f" (object + {conf['support_px']} px around it)"
     if len(ids) < conf["plane_min_points"]:
-        return Warp(mode, None, len(ids), False, f"{len(ids)} triangulated points{support} (< {conf['plane_min_points']})")
+        return Warp(mode, None, len(ids), False,
+                    f"{len(ids)} triangulated points{support} (< {conf['plane_min_points']})")
     Ta, Tq = model.poses[target][t_frame], model.poses["query"][q_frame]
     pts_a = model.points[ids] @ Ta[:3, :3].T + Ta[:3, 3]
     c = np.median(pts_a, 0)
@@ -323,3 +350,16 @@ def hull_mask(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray
         cv2.circle(out, (int(round(u)), int(round(v))), r, 1, -1)
     recs = sorted({v[0] for v in views})
     return out.astype(bool), f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"
+
+
+def summary(model: Model3D, frames: dict) -> dict:
+    """What a person needs of a reconstruction: ok, why not, frames registered per recording."""
+    return {"ok": model.ok, "reason": model.reason,
+            "registered": {r: len(model.poses.get(r, {})) for r in frames},
+            "frames": {r: len(f) for r, f in frames.items()},
+            "camera": model.camera.to_dict() if model.camera else None}
+
+
+def summary_line(s: dict) -> str:
+    registered = ", ".join(f"{r} {s['registered'][r]}/{s['frames'][r]}" for r in s["frames"])
+    return f"reconstruction: registered {registered}" if s["ok"] else f"reconstruction failed: {s['reason']}"

@@ -21,6 +21,7 @@ from annotator.geometry import PinholeCamera
 from annotator.io.labels import LabelWriter
 from annotator.matching import pipeline as matching
 from annotator.matching.groundtruth import instance_map
+from annotator.io.pairs import read_meta
 from annotator.warps import auto, colmap
 
 MIN_PIXELS = 100
@@ -28,7 +29,7 @@ MIN_PIXELS = 100
 
 
 def main(pair: Path, out: Path) -> dict:
-    meta = json.loads((pair / "meta.json").read_text())
+    meta = read_meta(pair)
     recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary")}
     m = matching.main(matching.confs["default"], recs, out / "work", targets=("auxiliary",), progress=False)
     model = colmap.reconstruct(colmap.confs["default"], m, out / "work", PinholeCamera.from_dict(meta["camera"]))
@@ -50,7 +51,8 @@ def main(pair: Path, out: Path) -> dict:
             if fm.flagged or src is None:
                 continue
             vm = m.verifiers["auxiliary"](fm.query, src)
-            w = auto.object_warps(colmap.confs["default"], feats_a.keypoints(src), m.features["query"].keypoints(fm.query),
+            w = auto.object_warps(colmap.confs["default"], feats_a.keypoints(src),
+                                  m.features["query"].keypoints(fm.query),
                                   vm.matches[:, ::-1], src, aux_maps[src] == oid, fm.query, size, model, "auxiliary",
                                   views[oid])["auto"]
             reasons[w.reason.split(":")[0]] = reasons.get(w.reason.split(":")[0], 0) + 1

@@ -5,10 +5,10 @@ The top-1 path ŝ(t) is cut into segments of near-diagonal progression
 split, optionally cut where A(t, ŝ(t)) falls below ``split_below``; uncovered t become
 singletons. The anchor of t is the best reference within ``anchor_radius`` of its segment's
 linear progression at t (from ŝ at the segment's first to ŝ at its last frame): segment-
-consistent, so one frame's wrong top-1 inside a good segment does not become its anchor. (Read literally, R(t) always holds
-ŝ(t) and the anchor would always be the top-1.) S_t = the anchor, then the global top-K under
-P(t, ·), deduplicated, at most ``max_candidates``. Unlike the public code, K is exactly the number
-of global candidates considered, so it matters.
+consistent, so one frame's wrong top-1 inside a good segment does not become its anchor. (Read
+literally, R(t) always holds ŝ(t) and the anchor would always be the top-1.) S_t = the anchor,
+then the global top-K under P(t, ·), deduplicated, at most ``max_candidates``. Unlike the public
+code, K is exactly the number of global candidates considered, so it matters.
 """
 
 from __future__ import annotations

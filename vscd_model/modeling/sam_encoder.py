@@ -77,7 +77,8 @@ class SamViTEncoder(nn.Module):
         wrong = sorted(k for k in set(expected) & set(enc) if enc[k].shape != expected[k].shape)
         if missing or wrong:
             what = f"missing {missing[:3]}" if missing else f"wrong shapes for {wrong[:3]}"
-            raise InputError(f"{path}: not a SAM ViT-B checkpoint ({what}{' ...' if len(missing or wrong) > 3 else ''}); "
+            more = " ..." if len(missing or wrong) > 3 else ""
+            raise InputError(f"{path}: not a SAM ViT-B checkpoint ({what}{more}); "
                              "expected the key layout of sam_vit_b_01ec64.pth (image_encoder.*)")
         vit.load_state_dict({k: enc[k] for k in expected})
         return cls(vit, input_size).eval()

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from annotator.errors import InputError
+from annotator.io.atomic import atomic_file
 
 SEMANTIC_OUTPUT = "/image_encoder/head/Conv_output_0"  # the 128 stride-16 channels, before the detail concat
 
@@ -33,9 +34,8 @@ def make_resizable(segmenter_encoder: Path, out: Path) -> None:
             if name:
                 dim.dim_param = name
     del sub.graph.value_info[:]
-    tmp = out.with_name(out.name + ".tmp")
-    onnx.save(sub, str(tmp))
-    tmp.replace(out)
+    with atomic_file(out) as tmp:
+        onnx.save(sub, str(tmp))
 
 
 class SegmenterEncoder(nn.Module):
@@ -57,7 +57,15 @@ class SegmenterEncoder(nn.Module):
             self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
         except Exception as e:
             raise InputError(f"{onnx_path}: not a loadable ONNX encoder ({str(e).splitlines()[0][:160]})") from None
-        self.input_name = self.session.get_inputs()[0].name
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        fits = (len(inputs) == 1 and len(inputs[0].shape) == 4 and inputs[0].shape[1] == 3
+                and len(outputs) == 1 and len(outputs[0].shape) == 4 and outputs[0].shape[1] == self.embed_dim)
+        if not fits:
+            got = ", ".join(f"{t.name} {t.shape}" for t in [*inputs, *outputs])
+            raise InputError(f"{onnx_path}: not a VSCDNet frame encoder (expects one (B, 3, H, W) input and one "
+                             f"(B, {self.embed_dim}, h, w) output; has {got}); pass the model folder "
+                             "'annotate train model' wrote")
+        self.input_name = inputs[0].name
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         size = self.input_size * self.scale

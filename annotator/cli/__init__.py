@@ -1,0 +1,77 @@
+"""The ``annotate`` command line: one subcommand per job, each with its own ``--help``.
+
+Options are validated by argparse before any work (a bad value: usage error, exit 2). Bad input
+found later ends with a one-line ``error: ...`` on stderr and exit status 2; an environment fault
+(permission denied, a full disk) with one line naming the path; Ctrl-C and SIGTERM keep what was
+complete, discard what was half-written, and exit 130 / 143.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import os
+import signal
+import sys
+
+from annotator.cli import data, matching, model, segmenter
+from annotator.errors import InputError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="annotate", description=(
+        "Label video scene change detection data: generate synthetic pairs with exact ground truth, "
+        "ingest recordings, segment objects, train and measure the project's models."))
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("-v", "--verbose", action="store_true", help="also show COLMAP's own log lines")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    groups = {name: sub.add_parser(name, help=text).add_subparsers(dest=name, required=True, metavar="WHAT")
+              for name, text in (("train", "train the project's own models"),
+                                 ("eval", "measure a component against exact ground truth"),
+                                 ("bench", "benchmarks that print figures"))}
+    data.add_commands(sub, groups["bench"])
+    model.add_commands(sub, groups["train"], groups["eval"], groups["bench"])
+    matching.add_commands(sub, groups["eval"], groups["bench"])
+    segmenter.add_commands(groups["train"], groups["eval"])
+    return parser
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the program is, so every temporary is cleaned up as for Ctrl-C."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
+def _os_error(e: OSError) -> str:
+    path = e.filename or "output"
+    if e.errno == errno.ENOSPC:
+        return f"{path}: no space left on the device; free some space (or write elsewhere) and rerun"
+    if isinstance(e, PermissionError):
+        return f"{path}: permission denied; make it readable/writable for you or choose another path"
+    return f"{path}: {e.strerror or e}; check the path and rerun"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not args.verbose:
+        os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's log lines, before pycolmap is imported
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        args.func(args)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # the reader of stdout went away (e.g. '| head'): nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except OSError as e:
+        print(f"error: {_os_error(e)}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, Terminated) as e:
+        print("interrupted; completed results were kept, partial ones discarded", file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return 0

@@ -1,0 +1,95 @@
+"""Commands of the matching and warp stages: ``match``, ``eval matching``, ``bench matching``."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+from annotator.cli import options as opt
+
+
+def cmd_match(args) -> None:
+    from annotator.geometry import PinholeCamera
+    from annotator.matching import pipeline
+    from annotator.warps import colmap
+
+    opt.check_output(args.out, [args.query, args.target])
+    conf = dict(pipeline.confs["default"], ingest=dict(pipeline.confs["default"]["ingest"], max_side=args.max_side))
+    m = pipeline.main(conf, {"query": args.query, "target": args.target}, args.out, targets=("target",),
+                      progress=not args.quiet)
+    rows = pipeline.match_rows(m, "target")
+    result = {"matches": rows, "flagged": sum(r["flagged"] for r in rows),
+              "written": str(args.out / "matches" / "query_to_target.json")}
+    if not args.json:
+        print(pipeline.table(rows))
+    if args.reconstruct:
+        fq = m.frames["query"]
+        intr = PinholeCamera(*args.intrinsics, *fq.source_size).scaled(*fq.size) if args.intrinsics else None
+        model = colmap.reconstruct(colmap.confs["default"], m, args.out, intr, verbose=args.verbose)
+        result["reconstruction"] = colmap.summary(model, m.frames)
+        if not args.json:
+            print(colmap.summary_line(result["reconstruction"]))
+    print(json.dumps(result))
+
+
+def cmd_eval_matching(args) -> None:
+    from annotator.matching import evaluate
+    from annotator.io.pairs import find_pairs
+    from annotator.synth import generate
+
+    if args.work:
+        opt.check_output(args.work, [args.data])
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.work or Path(tmp)
+        pairs = find_pairs(args.data) if args.data else generate.main(
+            generate.make_conf(args.preset), work / "pairs", pairs=args.pairs, seed=args.seed, progress=not args.quiet)
+        result = evaluate.main(pairs, work / "matching", progress=not args.quiet)
+    result.update(preset=None if args.data else args.preset, seed=None if args.data else args.seed)
+    if not args.json:
+        print(evaluate.table(result))
+    print(json.dumps(result))
+
+
+def cmd_bench_matching(args) -> None:
+    from annotator.matching import benchmark
+
+    if args.work:
+        opt.check_output(args.work)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = benchmark.main(args.frames, args.size, args.seed, args.work or Path(tmp), progress=not args.quiet)
+    print(benchmark.table(rows))
+    print(json.dumps({"matching_benchmark": rows}))
+
+
+def add_commands(sub, evaluate, bench) -> None:
+    p = sub.add_parser("match", help="match every query frame to a frame of another recording",
+                       description="Retrieval + geometric verification + temporal consistency; writes "
+                                   "OUT/matches/query_to_target.json and prints one line per query frame.")
+    p.add_argument("--query", type=Path, required=True, help="query video or image folder")
+    p.add_argument("--target", type=Path, required=True, help="auxiliary or reference video or image folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (caches are reused on rerun)")
+    p.add_argument("--max-side", type=opt.integer(16, opt.MAX_SIDE), default=640,
+                   help="working resolution: longest side")
+    p.add_argument("--reconstruct", action="store_true", help="also build the joint COLMAP model (OUT/colmap)")
+    p.add_argument("--intrinsics", type=opt.intrinsics, metavar="FX,FY,CX,CY",
+                   help="pinhole intrinsics at the source resolution (OpenCV pixels); else COLMAP estimates them")
+    opt.add_json(p)
+    p.set_defaults(func=cmd_match)
+
+    e = evaluate.add_parser("matching", help="frame matching accuracy and warp IoU on generated pairs")
+    opt.add_pairs(e, 3)
+    opt.add_seed(e)
+    opt.add_preset(e)
+    e.add_argument("--data", type=Path, help="evaluate these generated pairs instead of generating")
+    e.add_argument("--work", type=Path, help="keep generated pairs and caches here (reruns reuse them)")
+    opt.add_json(e)
+    e.set_defaults(func=cmd_eval_matching)
+
+    b = bench.add_parser("matching", help="per-frame matching/warp cost for growing recordings, COLMAP time")
+    b.add_argument("--frames", type=opt.int_list(10, 100_000), default=[100, 300, 1000],
+                   help="recording lengths, e.g. 100,300,1000")
+    b.add_argument("--size", type=opt.size, default=[640, 480])
+    opt.add_seed(b)
+    b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")
+    b.set_defaults(func=cmd_bench_matching)

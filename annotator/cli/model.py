@@ -1,0 +1,191 @@
+"""Commands of VSCDNet and of scoring: ``predict``, ``score``, ``train model``, ``eval model``,
+``bench model``."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+from annotator.cli import options as opt
+from annotator.errors import InputError
+
+
+def _predict_conf(args) -> dict:
+    from vscd_model import predict
+
+    return dict(predict.confs["default"], keyframes=args.keyframes, threshold=getattr(args, "threshold", None),
+                min_area=getattr(args, "min_area", None))
+
+
+def cmd_predict(args) -> None:
+    from vscd_model import predict
+    from vscd_model.build import require_model_folder
+
+    require_model_folder(args.model)
+    opt.check_output(args.out, [args.ref, args.query], kind="predict", force=args.force)
+    res = predict.main(_predict_conf(args), args.ref, args.query, args.out, args.model, all_frames=args.all_frames,
+                       progress=not args.quiet, force=args.force)
+    frames = res["frames"]
+    changed = sum(f["changed_share"] > 0 for f in frames)
+    print(f"{len(frames)} query frames predicted ({len(set(res['query_keyframes']))} keyframes), "
+          f"{changed} with change; wrote {args.out}/masks, {args.out}/prob, {args.out}/predictions.json")
+    print(json.dumps({"out": str(args.out), "frames": len(frames), "frames_with_change": changed,
+                      "query_keyframes": res["query_keyframes"], "reference_keyframes": res["reference_keyframes"]}))
+
+
+def _check_score_sources(args) -> None:
+    """Either --pred, or --model with --ref and --query (and an optional --out), checked before any work."""
+    if args.pred is None and not (args.model and args.ref and args.query):
+        raise InputError("give --pred DIR, or --model with --ref and --query to predict first")
+    if args.pred is not None and (args.model or args.ref or args.query or args.out):
+        raise InputError("--pred scores existing predictions; drop --model/--ref/--query/--out (or drop --pred)")
+    if args.model:
+        from vscd_model.build import require_model_folder
+
+        require_model_folder(args.model)
+    if args.out:
+        opt.check_output(args.out, [args.ref, args.query, args.labels], kind="predict", force=args.force)
+
+
+def cmd_score(args) -> None:
+    from annotator import score
+
+    _check_score_sources(args)
+    with tempfile.TemporaryDirectory() as tmp:
+        pred = args.pred
+        if pred is None:
+            from vscd_model import predict
+
+            pred = args.out or Path(tmp) / "pred"
+            predict.main(_predict_conf(args), args.ref, args.query, pred, args.model, progress=not args.quiet,
+                         force=args.force)
+        result = score.main(args.labels, pred, resolution=args.resolution or None, flag_threshold=args.flag_threshold)
+    if not args.json:
+        print(score.table(result))
+    if not args.frames:
+        for r in result["pairs"]:
+            r.pop("frame_scores")
+    print(json.dumps(result))
+
+
+def cmd_train_model(args) -> None:
+    from annotator.io.atomic import write_manifest
+    from vscd_model import train
+
+    continued_here = args.init is not None and args.init.resolve() == args.out.resolve()
+    opt.check_output(args.out, [] if continued_here else [args.init], kind="train model",
+                     force=args.force or continued_here)
+    conf = train.make_conf(args.conf, args.encoder, args.sam_checkpoint, args.input_size, args.iters, args.lr)
+    info = train.main(conf, args.out, args.cache, progress=not args.quiet, init=args.init)
+    write_manifest(args.out, "train model")
+    print(f"trained in {info['train_seconds']:.0f} s (+{info['data_seconds']:.0f} s data); best validation F1 "
+          f"{info['best_val_f1']:.3f}; wrote {args.out}/weights.pt, {args.out}/model.json")
+
+
+def cmd_eval_model(args) -> None:
+    from vscd_model import evaluate
+
+    if args.work:
+        opt.check_output(args.work)
+    with tempfile.TemporaryDirectory() as tmp:
+        result = evaluate.main(args.model, args.preset, args.seed, args.pairs, args.work or Path(tmp), args.cache,
+                               args.keyframes, progress=not args.quiet)
+    if not args.json:
+        print(evaluate.table(result))
+    print(json.dumps(result))
+
+
+def cmd_bench_model(args) -> None:
+    from annotator.synth import generate
+    from vscd_model import benchmark
+    from vscd_model.build import require_model_folder
+
+    require_model_folder(args.model)  # a wrong --model is reported before generating
+    with tempfile.TemporaryDirectory() as tmp:
+        (pair,) = generate.main(generate.make_conf(args.preset), args.work or Path(tmp), pairs=1, seed=args.seed,
+                                progress=not args.quiet)
+        res = benchmark.main(args.model, pair / "reference.mp4", pair / "query.mp4", args.keyframes, args.repeats,
+                             args.threads)
+    print(benchmark.table(res))
+    print(json.dumps(res))
+
+
+def add_commands(sub, train, evaluate, bench) -> None:
+    from vscd_model.train import confs
+
+    p = sub.add_parser("score", help="score change predictions against labels (the paper's frame-wise F1 and more)",
+                       description="Frame-wise F1 as the paper's public code defines it, IoU, precision, recall, "
+                                   "false-alarm rate on empty-label frames, flagged-frame hit rate; per pair, "
+                                   "overall, and stratified by video length and number of changes when known.")
+    p.add_argument("--labels", type=Path, required=True, help="a label folder, a generated pair, or a folder of them")
+    p.add_argument("--pred", type=Path, help="the prediction folder (or a folder of them, named as the pairs)")
+    p.add_argument("--model",
+                   help="predict first with this VSCDNet ('bundled' or a model folder); needs --ref, --query")
+    p.add_argument("--ref", type=Path, help="reference video or image folder (with --model)")
+    p.add_argument("--query", type=Path, help="query video or image folder (with --model)")
+    opt.add_keyframes(p, help="keyframes per video (with --model)")
+    p.add_argument("--out", type=Path, help="keep the predictions made with --model here")
+    p.add_argument("--resolution", type=opt.resolution, default=1024,
+                   help="score at RxR as the paper does (default 1024; 0 = native)")
+    p.add_argument("--flag-threshold", type=opt.SHARE, default=0.005,
+                   help="a frame is flagged when more than this share of it (0..1) is predicted changed")
+    p.add_argument("--frames", action="store_true", help="include per-frame scores in the JSON")
+    opt.add_force(p)
+    opt.add_json(p)
+    p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("predict", help="predict change masks for the query keyframes with VSCDNet",
+                       description="Writes OUT/prob/<frame>.png, OUT/masks/<frame>.png and OUT/predictions.json "
+                                   "for every query keyframe (and every query frame with --all-frames).")
+    p.add_argument("--ref", type=Path, required=True, help="reference video or image folder")
+    p.add_argument("--query", type=Path, required=True, help="query video or image folder")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output folder: new, empty, or an earlier prediction (replaced when complete)")
+    p.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
+    opt.add_keyframes(p)
+    p.add_argument("--threshold", type=opt.PROBABILITY,
+                   help="mask = probability >= threshold, 0..1 (default: the model's, from validation)")
+    p.add_argument("--min-area", type=opt.SHARE,
+                   help="drop regions smaller than this share (0..1) of the frame (default: the model's)")
+    p.add_argument("--all-frames", action="store_true",
+                   help="also predict every other query frame from its nearest keyframe")
+    opt.add_force(p)
+    p.set_defaults(func=cmd_predict)
+
+    t = train.add_parser("model", help="train VSCDNet on generated pairs (train/validation seeds)")
+    t.add_argument("--out", type=Path, required=True, help="folder for weights.pt and model.json")
+    t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
+    t.add_argument("--cache", type=Path, default=opt.USER_CACHE / "vscd",
+                   help=f"generated and packed training pairs (default {opt.USER_CACHE / 'vscd'})")
+    t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small", help="frame encoder")
+    t.add_argument("--sam-checkpoint", type=Path, help="sam_vit_b_01ec64.pth (with --encoder sam_vit_b; kept frozen)")
+    t.add_argument("--input-size", type=opt.integer(64, 2048),
+                   help="input resolution of the SAM encoder (default 1024)")
+    t.add_argument("--init", type=Path, help="continue training from this model folder (same settings)")
+    t.add_argument("--iters", type=opt.COUNT, help="training steps (default: the conf's)")
+    t.add_argument("--lr", type=opt.number(0, 1, lo_open=True), help="peak learning rate (default: the conf's)")
+    opt.add_force(t)
+    t.set_defaults(func=cmd_train_model)
+
+    e = evaluate.add_parser("model", help="VSCDNet, its ablations and the image baseline on held-out generated pairs")
+    opt.add_pairs(e, 6)
+    opt.add_seed(e, help="generator seed of the test pairs (not a training seed)")
+    opt.add_preset(e)
+    e.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
+    opt.add_keyframes(e)
+    e.add_argument("--work", type=Path, help="keep test pairs and predictions here (reruns reuse the pairs)")
+    e.add_argument("--cache", type=Path, default=opt.USER_CACHE / "vscd",
+                   help=f"validation pairs for the baseline's tuning (default {opt.USER_CACHE / 'vscd'})")
+    opt.add_json(e)
+    e.set_defaults(func=cmd_eval_model)
+
+    b = bench.add_parser("model", help="VSCDNet prediction time and peak memory for T keyframes per video")
+    b.add_argument("--model", default="bundled")
+    opt.add_keyframes(b)
+    opt.add_preset(b, help="the generated pair to predict")
+    opt.add_seed(b)
+    b.add_argument("--repeats", type=opt.integer(1, 1000), default=3)
+    b.add_argument("--threads", type=opt.integer(1, 256), default=2)
+    b.add_argument("--work", type=Path, help="keep the generated pair here")
+    b.set_defaults(func=cmd_bench_model)

@@ -1,0 +1,58 @@
+"""Commands of the promptable segmenter: ``train segmenter``, ``eval segmenter``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from annotator.cli import options as opt
+
+
+def cmd_train_segmenter(args) -> None:
+    from annotator.io.atomic import write_manifest
+    from annotator.segment import train
+
+    opt.check_output(args.out, kind="train segmenter", force=args.force)
+    info = train.main(train.confs[args.conf], args.out, args.cache, progress=not args.quiet)
+    write_manifest(args.out, "train segmenter")
+    print(f"trained in {info['train_seconds']:.0f} s (+{info['render_seconds']:.0f} s rendering); best validation "
+          f"IoU {info['best_val_iou_mask0']:.3f}; wrote {args.out}/encoder.onnx, decoder.onnx, model.json")
+
+
+def cmd_eval_segmenter(args) -> None:
+    from annotator.segment import evaluate
+
+    if args.overlays:
+        opt.check_output(args.overlays, [args.real, args.real_images])
+    result = evaluate.evaluate_synthetic(args.model, args.seed, args.pairs, args.preset, progress=not args.quiet)
+    if args.real:
+        real = evaluate.evaluate_real(args.model, args.real / "objects.json", args.real_images or args.real.parent /
+                                      "obchange", args.overlays)
+        result.update(real_box_iou_mean=real["box_iou_mean"], real_objects=real["objects"])
+    if not args.json:
+        print(evaluate.table(result, args.preset, args.seed, args.pairs))
+    print(json.dumps(result))
+
+
+def add_commands(train, evaluate) -> None:
+    from annotator.segment.train import confs
+
+    t = train.add_parser("segmenter", help="train the bundled promptable segmenter on generated frames")
+    t.add_argument("--out", type=Path, required=True, help="folder for encoder.onnx, decoder.onnx, model.json")
+    t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
+    t.add_argument("--cache", type=Path, default=opt.USER_CACHE / "segmenter",
+                   help=f"rendered training frames (default {opt.USER_CACHE / 'segmenter'})")
+    opt.add_force(t)
+    t.set_defaults(func=cmd_train_segmenter)
+
+    e = evaluate.add_parser("segmenter", help="box / click IoU and latency on held-out generated frames")
+    opt.add_pairs(e, 6)
+    opt.add_seed(e, help="first generator seed (must not be a training seed)")
+    opt.add_preset(e)
+    e.add_argument("--model", default="bundled", help="'bundled' or a SAM v1 / SAM2 ONNX export (folder or file)")
+    e.add_argument("--real", type=Path,
+                   help="folder with objects.json + masks, e.g. ../shared/data/real/obchange_masks")
+    e.add_argument("--real-images", type=Path, help="root of the real images (default: REAL/../obchange)")
+    e.add_argument("--overlays", type=Path, help="save real-image overlays here")
+    opt.add_json(e)
+    e.set_defaults(func=cmd_eval_segmenter)
