@@ -167,7 +167,7 @@ BAD_OPTIONS = [
                                                           "--keyframes 0"),
     ("eval model", "--keyframes 0"), ("eval model", "--pairs 0"), ("eval segmenter", "--pairs 0"),
     ("eval matching", "--seed -1"), ("bench model", "--keyframes 0"), ("bench model", "--repeats 0"),
-    ("bench model", "--threads 0"), ("bench matching", "--frames 0"), ("bench synth", "--pairs 0"),
+    ("bench model", "--threads 0"), ("bench matching", "--lengths 0"), ("bench synth", "--pairs 0"),
     ("train model --out O", "--iters 0"), ("train model --out O", "--lr nan"), ("train model --out O", "--lr -1"),
 ]
 
@@ -216,21 +216,21 @@ def test_environment_faults_are_one_line_errors(tiny_pair, tmp_path, capsys, mon
 
 
 def test_corrupt_caches_are_recomputed_saying_so(tiny_pair, tmp_path, capsys):
-    from annotator.matching import pipeline
+    from annotator.matching import chain
 
     recs = {"query": tiny_pair / "query.mp4", "auxiliary": tiny_pair / "auxiliary.mp4"}
-    first = pipeline.main(pipeline.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
-    rows = pipeline.match_rows(first, "auxiliary")
+    first = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
+    rows = chain.match_rows(first, "auxiliary")
     with open(tmp_path / "features" / "query" / "descriptors.npy", "r+b") as f:
         f.truncate(100)
     (tmp_path / "matches" / "query_to_auxiliary.json").write_text("{bad")
     (tmp_path / "frames" / "auxiliary" / "index.json").write_text("{")
     capsys.readouterr()
-    again = pipeline.main(pipeline.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
+    again = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
     err = capsys.readouterr().err
     for what in ("frame cache", "feature cache", "match cache"):
         assert f"corrupt {what}" in err
-    assert pipeline.match_rows(again, "auxiliary") == rows
+    assert chain.match_rows(again, "auxiliary") == rows
 
 
 def test_malformed_meta_and_wrong_onnx_encoder(tiny_pair, tmp_path, capsys):

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from annotator.matching import align, groundtruth, pipeline
+from annotator.matching import align, chain
+from annotator.synth import groundtruth
 from annotator.warps import homography as hg
 
 
@@ -78,14 +79,14 @@ def test_frame_matching_on_a_generated_pair(clean_pair, tmp_path):
     auxiliary recording (a path like the query's)."""
     meta = __import__("json").loads((clean_pair / "meta.json").read_text())
     recs = {r: clean_pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
-    m = pipeline.main(pipeline.confs["default"], recs, tmp_path, progress=False)
+    m = chain.main(chain.confs["default"], recs, tmp_path, progress=False)
     nbh = groundtruth.neighbourhoods(groundtruth.overlap_matrix(clean_pair, "query", "auxiliary"))
     correct = [fm.target in n for fm, n in zip(m.matches["auxiliary"], nbh)]
     assert np.mean(correct) >= 0.95
     # cost grows linearly: a bounded number of verifications per query frame
     assert len(m.verifiers["auxiliary"].cache) <= 12 * len(m.frames["query"])
     # a rerun reuses the caches: the same matches, without verifying anything again
-    again = pipeline.main(pipeline.confs["default"], recs, tmp_path, progress=False)
+    again = chain.main(chain.confs["default"], recs, tmp_path, progress=False)
     assert again.matches["auxiliary"] == m.matches["auxiliary"]
     assert len(again.verifiers["auxiliary"].cache) == 0
 
@@ -134,3 +135,37 @@ def test_recordings_of_different_sizes_are_refused(tmp_path, capsys):
     assert cli(["-q", "match", "--query", str(tmp_path / "a"), "--target", str(tmp_path / "b"), "--out",
                 str(tmp_path / "o")]) == 2
     assert "different working sizes" in capsys.readouterr().err
+
+
+def test_a_changed_input_recomputes_exactly_the_stages_after_it(clean_pair, tmp_path):
+    """Every stage of the chain is a keyed file: rerun with the same inputs writes nothing; a
+    changed target recording recomputes its frames and features, the shared vocabulary and the
+    matches, not the query's frames and features; changed matching settings recompute only the
+    matches."""
+    import shutil
+
+    recs = {"query": clean_pair / "query", "auxiliary": tmp_path / "aux"}
+    shutil.copytree(clean_pair / "auxiliary", recs["auxiliary"])
+    out = tmp_path / "out"
+    artefacts = {"frames query": "frames/query/index.json", "frames auxiliary": "frames/auxiliary/index.json",
+                 "features query": "features/query/index.json", "features auxiliary": "features/auxiliary/index.json",
+                 "retrieval": "retrieval/index.json", "matches": "matches/query_to_auxiliary.json"}
+
+    def stamps():
+        return {k: (out / p).stat().st_mtime_ns for k, p in artefacts.items()}
+
+    conf = chain.confs["default"]
+    chain.main(conf, recs, out, targets=("auxiliary",), progress=False)
+    first = stamps()
+    chain.main(conf, recs, out, targets=("auxiliary",), progress=False)
+    assert stamps() == first
+    frames = sorted((recs["auxiliary"]).iterdir())
+    frames[-1].unlink()  # the auxiliary recording changes: one frame fewer
+    chain.main(conf, recs, out, targets=("auxiliary",), progress=False)
+    second = stamps()
+    assert {k for k in artefacts if second[k] != first[k]} == {"frames auxiliary", "features auxiliary", "retrieval",
+                                                               "matches"}
+    stricter = dict(conf, matches=dict(conf["matches"], neighbour_frames=1))
+    chain.main(stricter, recs, out, targets=("auxiliary",), progress=False)
+    third = stamps()
+    assert {k for k in artefacts if third[k] != second[k]} == {"matches"}

@@ -5,7 +5,8 @@ import json
 import numpy as np
 
 from annotator.cli import main as cli
-from annotator.segment import Predictor, data, evaluate, train
+from annotator.eval import segmenter as evaluate
+from annotator.segment import Predictor, data, train
 from annotator.segment.onnx_models import BUNDLED_DIR, Sam1Onnx
 
 

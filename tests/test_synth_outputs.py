@@ -110,3 +110,21 @@ def test_committed_example_is_what_make_example_produces(tmp_path):
     for f in (0, 33, meta["recordings"]["query"]["frames"] - 1):
         name = f"{f:06d}.png"
         assert (again / "gt" / "masks" / name).read_bytes() == (example / "gt" / "masks" / name).read_bytes()
+
+
+def test_one_held_out_rule_for_both_models():
+    """A pair is (seed, index): the segmenter's seed ranges and VSCDNet's seeded splits are
+    checked by the same intersection."""
+    from annotator.errors import InputError
+    from annotator.synth import splits
+
+    segmenter = {"train_seeds": [100, 160], "val_seeds": [200, 206]}
+    vscd = {"splits": {"val-default": {"seed": 300, "preset": "default", "pairs": 4}}}
+    splits.check_held_out(splits.PairSet("eval", 160, 6, one_per_seed=True), segmenter)  # just after the range
+    with pytest.raises(InputError, match="train seeds split"):
+        splits.check_held_out(splits.PairSet("eval", 155, 6, one_per_seed=True), segmenter)
+    splits.check_held_out(splits.PairSet("eval", 301, 6), vscd)  # another seed: other pairs
+    with pytest.raises(InputError, match="val-default split"):
+        splits.check_held_out(splits.PairSet("eval", 300, 1), vscd)
+    with pytest.raises(InputError):  # (300, 0) is pair 0 of seed 300 under either layout
+        splits.check_held_out(splits.PairSet("eval", 298, 3, one_per_seed=True), vscd)

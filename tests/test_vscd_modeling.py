@@ -156,13 +156,11 @@ def test_ablation_switches_set_the_fusion_weights_and_candidates(tiny_net, monke
 
 
 def test_sam_vit_b_loads_from_the_official_checkpoint_layout(tmp_path):
-    from vscd_model.modeling.sam_encoder import SamViTEncoder, _segment_anything_modeling
-
-    _segment_anything_modeling()
-    from segment_anything.build_sam import build_sam_vit_b
+    from vscd_model.modeling.sam_encoder import SamViTEncoder, segment_anything_module
 
     torch.manual_seed(0)
-    sam = build_sam_vit_b(None)  # random weights, the official full-model key layout
+    # random weights, the official full-model key layout
+    sam = segment_anything_module("build_sam").build_sam_vit_b(None)
     ckpt = tmp_path / "sam_vit_b_01ec64.pth"
     torch.save(sam.state_dict(), ckpt)
     enc = SamViTEncoder.from_checkpoint(ckpt, input_size=1024)
@@ -260,3 +258,30 @@ def test_decoder_widths_must_match_the_token_stride():
     assert len(QueryGuidedDecoder(64, 16).blocks) == 4
     with pytest.raises(ValueError, match="one width per"):
         QueryGuidedDecoder(64, 16, widths=(64, 32, 16))
+
+
+def test_the_frozen_backbone_is_cut_from_the_segmenter_by_output_name(tmp_path):
+    """VSCDNet's encoder is the segmenter's named ``semantic_tokens`` output (not a traced node
+    name): an exported segmenter cut by make_resizable gives its first 128 embedding channels at
+    any input size, and the bundled segmenter carries that output."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from annotator.segment.export import SEMANTIC_OUTPUT, export
+    from annotator.segment.modeling.segmenter import PromptableSegmenter
+    from annotator.segment.onnx_models import BUNDLED_DIR
+    from vscd_model.modeling.segmenter_encoder import make_resizable
+
+    torch.manual_seed(0)
+    model = PromptableSegmenter().eval()
+    enc, _ = export(model, tmp_path)
+    make_resizable(enc, tmp_path / "backbone.onnx")
+    session = ort.InferenceSession(str(tmp_path / "backbone.onnx"))
+    for size in (128, 192):
+        x = torch.randn(2, 3, size, size)
+        (tokens,) = session.run(None, {session.get_inputs()[0].name: x.numpy()})
+        with torch.no_grad():
+            expected = model.image_encoder(x)[:, :128].numpy()
+        np.testing.assert_allclose(tokens, expected, atol=1e-4)
+    bundled = ort.InferenceSession(str(BUNDLED_DIR / "encoder.onnx"))
+    assert SEMANTIC_OUTPUT in [o.name for o in bundled.get_outputs()]

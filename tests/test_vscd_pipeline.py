@@ -202,7 +202,7 @@ def test_frozen_segmenter_encoder_is_the_segmenters_own_and_trains_from_cached_t
     enc = SegmenterEncoder(tmp_path / "enc.onnx", input_size=512, scale=2)
     x = torch.randn(1, 3, 512, 512)
     big = torch.nn.functional.interpolate(x, size=(1024, 1024), mode="bilinear", align_corners=False).numpy()
-    (reference,) = full.run(None, {"images": big})
+    (reference,) = full.run(["image_embeddings"], {"images": big})
     assert np.allclose(enc(x).numpy(), reference[:, :128], atol=1e-4)  # the semantic stride-16 channels
     assert SegmenterEncoder(tmp_path / "enc.onnx", input_size=64,
                             scale=2)(torch.randn(3, 3, 64, 64)).shape == (3, 128, 8, 8)
@@ -236,7 +236,7 @@ def test_training_continues_from_a_model_with_the_same_settings(smoke_model, tmp
 
 
 def test_exact_token_flow_carries_reference_pixels_onto_the_query(video_pair, tmp_path):
-    from annotator.matching.groundtruth import overlap_matrix
+    from annotator.synth.groundtruth import overlap_matrix
     from vscd_model.modeling.correspondence import warp
 
     geometry = data.pack_geometry(video_pair, tmp_path)

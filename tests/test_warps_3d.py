@@ -6,7 +6,7 @@ import json
 import numpy as np
 
 from annotator.geometry import PinholeCamera, look_at, project
-from annotator.matching import pipeline
+from annotator.matching import chain
 from annotator.metrics import iou
 from annotator.warps import auto, colmap
 from annotator.warps.colmap import Model3D
@@ -106,7 +106,7 @@ def test_reconstruction_of_a_generated_pair_matches_ground_truth(tmp_path):
     pair = Path(__file__).parent.parent / "examples" / "pair_0000"
     meta = json.loads((pair / "meta.json").read_text())
     recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
-    m = pipeline.main(pipeline.confs["default"], recs, tmp_path, progress=False)
+    m = chain.main(chain.confs["default"], recs, tmp_path, progress=False)
     model = colmap.reconstruct(colmap.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
     assert model.ok, model.reason
     gt = json.loads((pair / "gt" / "cameras.json").read_text())
@@ -133,7 +133,7 @@ def test_reconstruction_is_deterministic_and_keyed(tmp_path):
 
     pair = Path(__file__).parent.parent / "examples" / "pair_0000"
     recs = {r: pair / f"{r}.mp4" for r in ("query", "auxiliary")}
-    m = pipeline.main(pipeline.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
+    m = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
     conf = dict(colmap.confs["default"], keyframes=16)
     first = colmap.reconstruct(conf, m, tmp_path / "first")
     second = colmap.reconstruct(conf, m, tmp_path / "second")

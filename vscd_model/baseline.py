@@ -36,7 +36,7 @@ def _feature_set(feats: list[tuple[np.ndarray, np.ndarray]]) -> FeatureSet:
     offsets = np.cumsum([0] + [len(k) for k, _ in feats])
     kps = np.concatenate([k for k, _ in feats]) if feats else np.zeros((0, 2), np.float32)
     desc = np.concatenate([d for _, d in feats]) if feats else np.zeros((0, 128), np.float32)
-    return FeatureSet(None, kps, desc, offsets)
+    return FeatureSet(None, {}, kps, desc, offsets)
 
 
 def difference(query: np.ndarray, warped: np.ndarray, valid: np.ndarray, conf: dict) -> np.ndarray:

@@ -16,11 +16,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.ingest import keyframe_indices
 from annotator.geometry import PinholeCamera, backproject_depth, project
 from annotator.io.atomic import atomic_dir, atomic_file
 from annotator.io.labels import LabelSet
 from annotator.io.recording import open_recording
-from annotator.matching.groundtruth import depth_map, overlap_matrix
+from annotator.synth.groundtruth import depth_map, overlap_matrix
 from annotator.synth import generate
 from vscd_model import transforms
 
@@ -213,8 +214,8 @@ class KeyframeSampler:
 
 def keyframe_sample(p: PackedPair, count: int) -> Sample:
     """The evaluation protocol: ``count`` keyframes of each video, linspace(0, L-1, T).round()."""
-    qi = np.linspace(0, len(p.query) - 1, count).round().astype(int)
-    ri = np.linspace(0, len(p.ref) - 1, count).round().astype(int)
+    qi = np.array(keyframe_indices(len(p.query), count))
+    ri = np.array(keyframe_indices(len(p.ref), count))
     tokens = (p.ref_tokens[ri], p.query_tokens[qi]) if p.ref_tokens is not None else (None, None)
     return Sample(p.ref[ri], p.query[qi], p.masks[qi], p.overlap[np.ix_(qi, ri)], *tokens, geometry=p.geometry,
                   ref_index=ri, query_index=qi)

@@ -16,18 +16,16 @@ import numpy as np
 from tqdm import tqdm
 
 from annotator import score
-from annotator.errors import InputError
 from annotator.io.atomic import write_image, write_json
 from annotator.io.labels import LabelSet, frame_name
-from annotator.synth import generate
+from annotator.synth import generate, splits
 from vscd_model import data
 from vscd_model.baseline import ImageDifferenceBaseline
 from vscd_model.build import CARD, load_model, mask_settings, model_dir
 from vscd_model.modeling.vscdnet import Switches
-from vscd_model.postprocess import binarize
+from vscd_model.postprocess import MIN_AREAS, best_setting, binarize, frame_f1
 from vscd_model.predict import read_keyframes
 from vscd_model.predictor import VSCDPredictor
-from vscd_model.train import MIN_AREAS, frame_f1
 
 ABLATIONS = {
     "VSCDNet": Switches(),
@@ -37,16 +35,14 @@ ABLATIONS = {
     "no alignment token": Switches(alignment_token=False),
 }
 BASELINE = "image baseline (top-1 + homography + difference)"
-THRESHOLDS = (0.6, 0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
+BASELINE_THRESHOLDS = (0.6, 0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)  # on its difference score (about 1 = change)
 
 
-def check_held_out(model: str | Path, seed: int) -> None:
-    """Refuse the seeds of the model's training and validation splits."""
+def check_held_out(model: str | Path, seed: int, pairs: int = 1) -> None:
+    """Refuse test pairs of the model's training and validation splits."""
     card = model_dir(model) / CARD
     if card.is_file():
-        for name, split in json.loads(card.read_text()).get("splits", {}).items():
-            if split["seed"] == seed:
-                raise InputError(f"seed {seed} is the model's {name} split; evaluate on another seed")
+        splits.check_held_out(splits.PairSet("the test pairs", seed, pairs), json.loads(card.read_text()))
 
 
 def _write_masks(root: Path, frames: list[int], masks) -> None:
@@ -61,19 +57,19 @@ def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool 
     if cache.is_file():
         return json.loads(cache.read_text())
     base = ImageDifferenceBaseline()
-    grid = [(t, a) for t in THRESHOLDS for a in MIN_AREAS]
-    f1 = {g: [] for g in grid}
+    runs = []  # per pair: (score maps, label masks) of its query keyframes
     for pair in tqdm(pairs, desc="tune baseline", disable=not progress):
         labels = LabelSet.open(pair / "gt")
         _, rf = read_keyframes(pair / "reference.mp4", keyframes)
         qi, qf = read_keyframes(pair / "query.mp4", keyframes, labels.frames)
-        frames = base.predict(rf, qf)
-        for t, a in grid:
-            f1[(t, a)].append(np.mean([frame_f1(base.threshold(fr.score, t, a), labels.mask(q))
-                                       for fr, q in zip(frames, qi)]))
-    means = {g: float(np.mean(v)) for g, v in f1.items()}
-    (t, a) = max(means, key=means.get)
-    result = {"threshold": t, "min_area": a, "val_f1": means[(t, a)], "val_pairs": [str(p) for p in pairs]}
+        runs.append(([fr.score for fr in base.predict(rf, qf)], [labels.mask(q) for q in qi]))
+
+    def f1(threshold, min_area):
+        return float(np.mean([np.mean([frame_f1(base.threshold(s, threshold, min_area), m) for s, m in zip(*run)])
+                              for run in runs]))
+
+    (t, a), best, _ = best_setting(f1, BASELINE_THRESHOLDS, MIN_AREAS)
+    result = {"threshold": t, "min_area": a, "val_f1": best, "val_pairs": [str(p) for p in pairs]}
     write_json(cache, result)
     return result
 
@@ -81,7 +77,7 @@ def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool 
 def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cache: Path, keyframes: int = 32,
          progress: bool = True) -> dict:
     net, info = load_model(model)  # a wrong --model is reported before any generating
-    check_held_out(model, seed)
+    check_held_out(model, seed, pairs)
     test = generate.main(generate.make_conf(preset), work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed,
                          progress=progress)
     val = data.generate_split(f"val-{preset}", 2 if preset == "hard" else 4, cache, progress=progress)

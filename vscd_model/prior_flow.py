@@ -4,10 +4,10 @@ For a query frame and a candidate reference frame: ORB features matched by Hammi
 the ratio test, a whole-frame homography (MAGSAC++ with the annotator's degeneracy checks), then
 DIS optical flow initialised with that homography, which follows the parallax a plane cannot.
 The learned local correspondence then searches its k×k window around this flow instead of
-around zero. Why: the frozen small encoder's tokens align poorly on their own (the previous
-bundled model's learned flow was 2.3 tokens off the exact flow on validation pairs, this prior
-0.23; the validation in ``train`` reports both). ORB, not SIFT: at 256² it is 7× faster and,
-matched this way, as accurate. Frames are the model's square input frames (uint8 RGB); flows are
+around zero. Why: the frozen encoder's tokens align poorly on their own, and this prior is far
+closer to the exact flow (the validation in ``train`` reports both errors; the figures are in the
+model card). ORB, not SIFT: much faster at the model's input size and, matched this way, as
+accurate. Frames are the model's square input frames (uint8 RGB); flows are
 in pixels of them, the convention of ``correspondence.warp``: query pixel x corresponds to
 reference pixel x + flow.
 """

@@ -20,17 +20,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from annotator.errors import InputError
 from annotator.io.atomic import atomic_file, write_json
-from annotator.score import paper_f1
 from annotator.segment.onnx_models import BUNDLED_DIR as SEGMENTER_DIR
+from annotator.training import bce_dice, fit, seed_everything
 from vscd_model import data, transforms
 from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
 from vscd_model.modeling.segmenter_encoder import make_resizable
-from vscd_model.postprocess import binarize
+from vscd_model.postprocess import MIN_AREAS, THRESHOLDS, best_setting, binarize, frame_f1
 from vscd_model.prior_flow import FlowPrior
 
 SMALL_ENCODER = {"name": "small", "embed_dim": 64, "widths": [16, 32, 64], "input_size": 192}
@@ -70,10 +69,7 @@ def make_conf(name: str, encoder: str = "small", sam_checkpoint: Path | None = N
 
 def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """BCE-with-logits + soft Dice, per frame, averaged over frames."""
-    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((1, 2, 3))
-    prob = torch.sigmoid(logits)
-    dice = 1 - (2 * (prob * target).sum((1, 2, 3)) + 1) / (prob.sum((1, 2, 3)) + target.sum((1, 2, 3)) + 1)
-    return (bce + dice).mean()
+    return bce_dice(logits, target, (1, 2, 3)).mean()
 
 
 def _flow_targets(out, s: data.Sample, reach: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -121,16 +117,6 @@ def alignment_loss(matching: torch.Tensor, overlap: torch.Tensor) -> torch.Tenso
     return -(target * torch.log(matching[keep].clamp_min(1e-8))).sum(1).mean()
 
 
-THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-MIN_AREAS = (0.0, 0.001, 0.002, 0.004, 0.008, 0.012, 0.016, 0.024)
-
-
-def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
-    """The paper's frame-wise F1 of one binary prediction against a (coverage or binary) target."""
-    p, t = pred.astype(bool), target >= 0.5
-    return float(paper_f1(int((p & t).sum()), int((p & ~t).sum()), int((~p & t).sum())))
-
-
 def forward(model, s: data.Sample):
     """The model on a sample, from its cached tokens when it has them."""
     prior = FlowPrior(s.ref).set_query(s.query) if model.conf.prior_flow else None
@@ -165,8 +151,7 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
         return float(np.mean([np.mean([frame_f1(binarize(a, threshold, min_area), b) for a, b in zip(prob, masks)])
                               for prob, masks in runs]))
 
-    grid = {(t, a): f1(t, a) for t in THRESHOLDS for a in MIN_AREAS}
-    (t, a), best = max(grid.items(), key=lambda kv: kv[1])
+    (t, a), best, grid = best_setting(f1, THRESHOLDS, MIN_AREAS)
     epe, still, prior = (round(float(x), 3) for x in np.mean(flows, 0)) if flows else (None, None, None)
     return {"f1_at_0.5": grid[(0.5, 0.0)], "f1": best, "threshold": t, "min_area": a, "flow_epe": epe,
             "no_flow_epe": still, "prior_flow_epe": None if prior is None or np.isnan(prior) else prior}
@@ -174,8 +159,7 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
     """Train (or, from ``init``'s weights, continue training) and write the model folder."""
-    torch.manual_seed(conf["seed"])
-    torch.set_num_threads(conf["threads"])
+    seed_everything(conf["seed"], conf["threads"])
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = conf["model"]["encoder"]
@@ -202,44 +186,41 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     val = [p for name, ps in splits.items() if name.startswith("val") for p in ps]
     data_s = time.perf_counter() - t0
     sampler = data.KeyframeSampler(train, conf["query_frames"], conf["ref_frames"], conf["seed"])
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf["lr"], total_steps=conf["iters"], pct_start=0.05)
-    best, best_state, history = -1.0, None, []
-    t1 = time.perf_counter()
-    bar = tqdm(range(1, conf["iters"] + 1), desc="train VSCDNet", disable=not progress)
-    for it in bar:
+    last = {}
+
+    def step():
         model.train()
         s = sampler.sample()
         out = forward(model, s)
-        seg = mask_loss(out.logits, torch.from_numpy(s.masks)[:, None])
+        last["mask"] = mask_loss(out.logits, torch.from_numpy(s.masks)[:, None])
         align = alignment_loss(out.matching, torch.from_numpy(s.overlap))
-        flow = flow_loss(out, s, reach(model)) if conf["flow_weight"] else torch.zeros(())
-        loss = seg + conf["align_weight"] * align + conf["flow_weight"] * flow
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        sched.step()
-        bar.set_postfix(mask=f"{seg.item():.3f}", align=f"{align.item():.3f}", flow=f"{flow.item():.2f}")
-        if it % conf["val_every"] == 0 or it == conf["iters"]:
-            v = validate(model, val, conf["val_keyframes"])
-            history.append({"iter": it, "val_f1": round(v["f1"], 4), "val_f1_at_0.5": round(v["f1_at_0.5"], 4),
-                            "threshold": v["threshold"], "min_area": v["min_area"], "mask_loss": round(seg.item(), 4),
-                            "flow_loss": round(flow.item(), 4), "val_flow_epe": v["flow_epe"]})
-            if progress:
-                tqdm.write(f"iter {it}: validation F1 {v['f1']:.4f} (threshold {v['threshold']}, min region "
-                           f"{v['min_area']:.1%}); {v['f1_at_0.5']:.4f} at 0.5; flow error {v['flow_epe']} tokens "
-                           f"(no flow {v['no_flow_epe']}, prior {v['prior_flow_epe']})")
-            if v["f1"] > best:
-                best, best_state = v["f1"], copy.deepcopy(trainable_state(model))
+        last["flow"] = flow_loss(out, s, reach(model)) if conf["flow_weight"] else torch.zeros(())
+        loss = last["mask"] + conf["align_weight"] * align + conf["flow_weight"] * last["flow"]
+        return loss, {"mask": f"{last['mask'].item():.3f}", "align": f"{align.item():.3f}",
+                      "flow": f"{last['flow'].item():.2f}"}
+
+    def validate_at(it: int):
+        v = validate(model, val, conf["val_keyframes"])
+        if progress:
+            tqdm.write(f"iter {it}: validation F1 {v['f1']:.4f} (threshold {v['threshold']}, min region "
+                       f"{v['min_area']:.1%}); {v['f1_at_0.5']:.4f} at 0.5; flow error {v['flow_epe']} tokens "
+                       f"(no flow {v['no_flow_epe']}, prior {v['prior_flow_epe']})")
+        return v["f1"], {"iter": it, "val_f1": round(v["f1"], 4), "val_f1_at_0.5": round(v["f1_at_0.5"], 4),
+                         "threshold": v["threshold"], "min_area": v["min_area"],
+                         "mask_loss": round(last["mask"].item(), 4), "flow_loss": round(last["flow"].item(), 4),
+                         "val_flow_epe": v["flow_epe"]}
+
+    t1 = time.perf_counter()
+    result = fit([p for p in model.parameters() if p.requires_grad], conf, step, validate_at,
+                 lambda: copy.deepcopy(trainable_state(model)), "train VSCDNet", progress)
+    best, best_state, history = result.best, result.best_state, result.history
     train_s = time.perf_counter() - t1
     model.load_state_dict(best_state, strict=False)  # calibrate the chosen checkpoint on validation
     calibration = validate(model, val, conf["val_keyframes"])
     info = {
         "model": conf["model"], "keyframes": conf["val_keyframes"],
-        "threshold": calibration["threshold"], "min_area": calibration["min_area"], "val_f1": round(calibration["f1"],
-                                                                                                    4),
+        "threshold": calibration["threshold"], "min_area": calibration["min_area"],
+        "val_f1": round(calibration["f1"], 4),
         "val_flow_epe": calibration["flow_epe"], "val_no_flow_epe": calibration["no_flow_epe"],
         "val_prior_flow_epe": calibration["prior_flow_epe"],
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}

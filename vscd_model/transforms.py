@@ -10,8 +10,7 @@ import cv2
 import numpy as np
 import torch
 
-PIXEL_MEAN = np.array([123.675, 116.28, 103.53], np.float32)
-PIXEL_STD = np.array([58.395, 57.12, 57.375], np.float32)
+from annotator.segment.transforms import SAM_MEAN, SAM_STD
 
 
 def resize_frames(frames, size: int) -> np.ndarray:
@@ -26,7 +25,7 @@ def resize_masks(masks, size: int) -> np.ndarray:
 
 def to_tensor(frames: np.ndarray) -> torch.Tensor:
     """(T, S, S, 3) uint8 → (T, 3, S, S) normalised float32."""
-    x = (frames.astype(np.float32) - PIXEL_MEAN) / PIXEL_STD
+    x = (frames.astype(np.float32) - SAM_MEAN) / SAM_STD
     return torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
 
 

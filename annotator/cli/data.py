@@ -55,7 +55,7 @@ def cmd_ingest(args) -> None:
 
 
 def cmd_bench_synth(args) -> None:
-    from annotator.synth import benchmark
+    from annotator.bench import synth as benchmark
 
     result = benchmark.main(_synth_conf(args), args.pairs, args.seed)
     print(benchmark.table(result))

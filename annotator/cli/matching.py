@@ -11,18 +11,18 @@ from annotator.cli import options as opt
 
 def cmd_match(args) -> None:
     from annotator.geometry import PinholeCamera
-    from annotator.matching import pipeline
+    from annotator.matching import chain
     from annotator.warps import colmap
 
     opt.check_output(args.out, [args.query, args.target])
-    conf = dict(pipeline.confs["default"], ingest=dict(pipeline.confs["default"]["ingest"], max_side=args.max_side))
-    m = pipeline.main(conf, {"query": args.query, "target": args.target}, args.out, targets=("target",),
+    conf = dict(chain.confs["default"], ingest=dict(chain.confs["default"]["ingest"], max_side=args.max_side))
+    m = chain.main(conf, {"query": args.query, "target": args.target}, args.out, targets=("target",),
                       progress=not args.quiet)
-    rows = pipeline.match_rows(m, "target")
+    rows = chain.match_rows(m, "target")
     result = {"matches": rows, "flagged": sum(r["flagged"] for r in rows),
               "written": str(args.out / "matches" / "query_to_target.json")}
     if not args.json:
-        print(pipeline.table(rows))
+        print(chain.table(rows))
     if args.reconstruct:
         fq = m.frames["query"]
         intr = PinholeCamera(*args.intrinsics, *fq.source_size).scaled(*fq.size) if args.intrinsics else None
@@ -34,7 +34,7 @@ def cmd_match(args) -> None:
 
 
 def cmd_eval_matching(args) -> None:
-    from annotator.matching import evaluate
+    from annotator.eval import matching as evaluate
     from annotator.io.pairs import find_pairs
     from annotator.synth import generate
 
@@ -52,12 +52,12 @@ def cmd_eval_matching(args) -> None:
 
 
 def cmd_bench_matching(args) -> None:
-    from annotator.matching import benchmark
+    from annotator.bench import matching as benchmark
 
     if args.work:
         opt.check_output(args.work)
     with tempfile.TemporaryDirectory() as tmp:
-        rows = benchmark.main(args.frames, args.size, args.seed, args.work or Path(tmp), progress=not args.quiet)
+        rows = benchmark.main(args.lengths, args.size, args.seed, args.work or Path(tmp), progress=not args.quiet)
     print(benchmark.table(rows))
     print(json.dumps({"matching_benchmark": rows}))
 
@@ -78,16 +78,14 @@ def add_commands(sub, evaluate, bench) -> None:
     p.set_defaults(func=cmd_match)
 
     e = evaluate.add_parser("matching", help="frame matching accuracy and warp IoU on generated pairs")
-    opt.add_pairs(e, 3)
-    opt.add_seed(e)
-    opt.add_preset(e)
+    opt.add_held_out_pairs(e, 3)
     e.add_argument("--data", type=Path, help="evaluate these generated pairs instead of generating")
     e.add_argument("--work", type=Path, help="keep generated pairs and caches here (reruns reuse them)")
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_matching)
 
     b = bench.add_parser("matching", help="per-frame matching/warp cost for growing recordings, COLMAP time")
-    b.add_argument("--frames", type=opt.int_list(10, 100_000), default=[100, 300, 1000],
+    b.add_argument("--lengths", type=opt.int_list(10, 100_000), default=[100, 300, 1000],
                    help="recording lengths, e.g. 100,300,1000")
     b.add_argument("--size", type=opt.size, default=[640, 480])
     opt.add_seed(b)

@@ -63,7 +63,7 @@ def cmd_score(args) -> None:
         result = score.main(args.labels, pred, resolution=args.resolution or None, flag_threshold=args.flag_threshold)
     if not args.json:
         print(score.table(result))
-    if not args.frames:
+    if not args.per_frame:
         for r in result["pairs"]:
             r.pop("frame_scores")
     print(json.dumps(result))
@@ -130,7 +130,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
                    help="score at RxR as the paper does (default 1024; 0 = native)")
     p.add_argument("--flag-threshold", type=opt.SHARE, default=0.005,
                    help="a frame is flagged when more than this share of it (0..1) is predicted changed")
-    p.add_argument("--frames", action="store_true", help="include per-frame scores in the JSON")
+    p.add_argument("--per-frame", action="store_true", help="include per-frame scores in the JSON")
     opt.add_force(p)
     opt.add_json(p)
     p.set_defaults(func=cmd_score)
@@ -156,8 +156,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
     t = train.add_parser("model", help="train VSCDNet on generated pairs (train/validation seeds)")
     t.add_argument("--out", type=Path, required=True, help="folder for weights.pt and model.json")
     t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
-    t.add_argument("--cache", type=Path, default=opt.USER_CACHE / "vscd",
-                   help=f"generated and packed training pairs (default {opt.USER_CACHE / 'vscd'})")
+    opt.add_cache(t, "vscd", "generated and packed training pairs")
     t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small", help="frame encoder")
     t.add_argument("--sam-checkpoint", type=Path, help="sam_vit_b_01ec64.pth (with --encoder sam_vit_b; kept frozen)")
     t.add_argument("--input-size", type=opt.integer(64, 2048),
@@ -169,14 +168,11 @@ def add_commands(sub, train, evaluate, bench) -> None:
     t.set_defaults(func=cmd_train_model)
 
     e = evaluate.add_parser("model", help="VSCDNet, its ablations and the image baseline on held-out generated pairs")
-    opt.add_pairs(e, 6)
-    opt.add_seed(e, help="generator seed of the test pairs (not a training seed)")
-    opt.add_preset(e)
+    opt.add_held_out_pairs(e, 6)
     e.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
     opt.add_keyframes(e)
     e.add_argument("--work", type=Path, help="keep test pairs and predictions here (reruns reuse the pairs)")
-    e.add_argument("--cache", type=Path, default=opt.USER_CACHE / "vscd",
-                   help=f"validation pairs for the baseline's tuning (default {opt.USER_CACHE / 'vscd'})")
+    opt.add_cache(e, "vscd", "validation pairs for the baseline's tuning")
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_model)
 

@@ -15,6 +15,8 @@ from annotator.errors import InputError
 from annotator.io.atomic import check_replaceable
 
 MAX_SIDE = 8192  # the largest frame side any command accepts
+USER_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vscd-annotator"
+"""Where training and evaluation keep generated data by default (not the folder the command runs in)."""
 
 
 def integer(lo: int, hi: int | None = None):
@@ -136,12 +138,23 @@ def add_pairs(p: argparse.ArgumentParser, default: int, help: str = "number of g
     p.add_argument("--pairs", type=COUNT, default=default, help=f"{help} (default {default})")
 
 
+def add_held_out_pairs(p: argparse.ArgumentParser, pairs: int) -> None:
+    """--pairs, --seed and --preset of the generated pairs an evaluation runs on."""
+    add_pairs(p, pairs)
+    add_seed(p, help="generator seed of the evaluated pairs (never a training or validation seed)")
+    add_preset(p)
+
+
 def add_keyframes(p: argparse.ArgumentParser, help: str = "keyframes per video, linspace(0, L-1, T).round()") -> None:
     p.add_argument("--keyframes", type=COUNT, default=32, help=f"{help}; at most every frame once (default 32)")
 
 
 def add_json(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print only the JSON line")
+
+
+def add_cache(p: argparse.ArgumentParser, name: str, what: str) -> None:
+    p.add_argument("--cache", type=Path, default=USER_CACHE / name, help=f"{what} (default {USER_CACHE / name})")
 
 
 def add_force(p: argparse.ArgumentParser) -> None:
@@ -179,7 +192,3 @@ def check_output(out: Path, inputs: list[Path | None] = (), kind: str | None = N
         raise InputError(f"{existing}: permission denied (not writable); choose a writable output folder")
     if kind is not None:
         check_replaceable(out, kind, force)
-
-
-USER_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vscd-annotator"
-"""Where training and evaluation keep generated data by default (not the folder the command runs in)."""

@@ -20,7 +20,7 @@ def cmd_train_segmenter(args) -> None:
 
 
 def cmd_eval_segmenter(args) -> None:
-    from annotator.segment import evaluate
+    from annotator.eval import segmenter as evaluate
 
     if args.overlays:
         opt.check_output(args.overlays, [args.real, args.real_images])
@@ -40,15 +40,12 @@ def add_commands(train, evaluate) -> None:
     t = train.add_parser("segmenter", help="train the bundled promptable segmenter on generated frames")
     t.add_argument("--out", type=Path, required=True, help="folder for encoder.onnx, decoder.onnx, model.json")
     t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
-    t.add_argument("--cache", type=Path, default=opt.USER_CACHE / "segmenter",
-                   help=f"rendered training frames (default {opt.USER_CACHE / 'segmenter'})")
+    opt.add_cache(t, "segmenter", "rendered training frames")
     opt.add_force(t)
     t.set_defaults(func=cmd_train_segmenter)
 
     e = evaluate.add_parser("segmenter", help="box / click IoU and latency on held-out generated frames")
-    opt.add_pairs(e, 6)
-    opt.add_seed(e, help="first generator seed (must not be a training seed)")
-    opt.add_preset(e)
+    opt.add_held_out_pairs(e, 6)
     e.add_argument("--model", default="bundled", help="'bundled' or a SAM v1 / SAM2 ONNX export (folder or file)")
     e.add_argument("--real", type=Path,
                    help="folder with objects.json + masks, e.g. ../shared/data/real/obchange_masks")

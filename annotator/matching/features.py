@@ -42,6 +42,7 @@ class FeatureSet:
     """The features of one recording's working frames."""
 
     root: Path
+    key: dict  # what the features were computed from: the next stages key their caches on it
     keypoints_all: np.ndarray
     descriptors_all: np.ndarray
     offsets: np.ndarray
@@ -57,7 +58,7 @@ class FeatureSet:
 
     @classmethod
     def load(cls, root: Path) -> "FeatureSet":
-        return cls(root, np.load(root / "keypoints.npy", mmap_mode="r"),
+        return cls(root, json.loads((root / "index.json").read_text()), np.load(root / "keypoints.npy", mmap_mode="r"),
                    np.load(root / "descriptors.npy", mmap_mode="r"), np.load(root / "offsets.npy"))
 
 

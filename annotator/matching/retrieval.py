@@ -6,11 +6,15 @@ intra-normalised, signed square root, L2. Similarity is the dot product."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+from annotator.errors import CACHE_ERRORS, warn
+from annotator.io.atomic import atomic_dir, write_json
 from annotator.matching.features import FeatureSet
 
 confs = {"vlad64": {"words": 64, "train_descriptors": 60000, "seed": 0, "top_k": 6}}
@@ -56,3 +60,39 @@ def top_k(query: np.ndarray, database: np.ndarray, k: int) -> tuple[np.ndarray, 
     k = min(k, database.shape[0])
     idx = np.argsort(-sim, axis=1)[:, :k]
     return idx, np.take_along_axis(sim, idx, 1)
+
+
+@dataclass
+class RetrievalIndex:
+    """The stage's artefact (``<out>/retrieval/``): the vocabulary learned once over every
+    recording of the job, and each recording's global frame descriptors."""
+
+    root: Path
+    key: dict
+    vocabulary: Vocabulary
+    descriptors: dict[str, np.ndarray]  # recording -> (frames, K * 128)
+
+
+def main(conf: dict, features: dict[str, FeatureSet], out: Path) -> RetrievalIndex:
+    """Learn the vocabulary over ``features`` (in the given order) and describe every frame;
+    reused while the settings and every recording's features are unchanged."""
+    root = Path(out) / "retrieval"
+    key = {"conf": conf, "features": [[name, f.key] for name, f in features.items()]}
+    if (root / "index.json").is_file():
+        try:
+            if json.loads((root / "index.json").read_text()) == key:
+                return _load(root, key, list(features))
+        except CACHE_ERRORS:
+            warn(f"{root}: corrupt retrieval cache; learning the vocabulary again")
+    vocab = Vocabulary.learn(conf, list(features.values()))
+    with atomic_dir(root, "retrieval") as tmp:
+        np.save(tmp / "vocabulary.npy", vocab.centres)
+        for name, f in features.items():
+            np.save(tmp / f"global_{name}.npy", global_descriptors(vocab, f))
+        write_json(tmp / "index.json", key)
+    return _load(root, key, list(features))
+
+
+def _load(root: Path, key: dict, names: list[str]) -> RetrievalIndex:
+    return RetrievalIndex(root, key, Vocabulary(np.load(root / "vocabulary.npy")),
+                          {name: np.load(root / f"global_{name}.npy") for name in names})

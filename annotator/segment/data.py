@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.ingest import keyframe_indices
 from annotator.segment.transforms import SAM_MEAN, SAM_STD, ResizeLongestSide
 from annotator.synth import generate, nuisance, textures
 from annotator.synth.layout import POSTER_ID
@@ -48,7 +49,7 @@ def render_frames(seed: int, pairs: int, preset: str = "default", per_recording:
         for rec in ("reference", "query", "auxiliary"):
             geometry = SceneGeometry(scene.room.solids(rec))
             poses = scene.poses[rec]
-            for i in np.linspace(0, len(poses) - 1, per_recording).round().astype(int):
+            for i in keyframe_indices(len(poses), per_recording):
                 buf = rasterize(scene.camera, poses[i], geometry)
                 rgb = shade(buf, scene.camera, poses[i], scene.room.textures, scene.lights[rec])
                 frames.append(Frame(nuisance.sensor(rgb, rng, conf["noise_std"], conf["jpeg_quality"]), buf.instance))

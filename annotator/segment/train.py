@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from annotator.io.atomic import atomic_file, write_json
 from annotator.segment import data
 from annotator.segment.export import export
 from annotator.segment.modeling.segmenter import PromptableSegmenter
+from annotator.training import bce_dice, fit, seed_everything
 
 confs = {
     "bundled": {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
@@ -73,10 +73,7 @@ def _forward(model, batch, prompts: int):
 
 def _losses(logits, iou_pred, gt):
     target = gt[:, None].expand_as(logits)
-    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((2, 3))
-    prob = torch.sigmoid(logits)
-    dice = 1 - (2 * (prob * target).sum((2, 3)) + 1) / (prob.sum((2, 3)) + target.sum((2, 3)) + 1)
-    per_mask = bce + dice  # (B, 4)
+    per_mask = bce_dice(logits, target, (2, 3))  # (B, 4)
     with torch.no_grad():
         hard = logits > 0
         inter = (hard & (target > 0.5)).sum((2, 3)).float()  # IoU against the area-averaged target
@@ -87,8 +84,7 @@ def _losses(logits, iou_pred, gt):
 
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
-    torch.manual_seed(conf["seed"])
-    torch.set_num_threads(conf["threads"])
+    seed_everything(conf["seed"], conf["threads"])
     t0 = time.perf_counter()
     per = conf["frames_per_recording"]
     train = _frames(cache, "train", data.TRAIN_SEEDS, conf["train_pairs"], "default", per, progress)
@@ -99,29 +95,25 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
     val_batches = [_batch(data.CropSampler(val, conf["crop"], conf["prompts"], seed=123), conf["batch"])
                    for _ in range(6)]
     model = PromptableSegmenter()
-    opt = torch.optim.AdamW(model.parameters(), lr=conf["lr"], weight_decay=conf["weight_decay"])
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf["lr"], total_steps=conf["iters"], pct_start=0.05)
-    best, best_state, history = -1.0, None, []
-    bar = tqdm(range(1, conf["iters"] + 1), desc="train segmenter", disable=not progress)
-    for it in bar:
+    last = {}
+
+    def step():
         model.train()
         logits, iou, gt = _forward(model, _batch(sampler, conf["batch"]), conf["prompts"])
-        loss, _ = _losses(logits, iou, gt)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        sched.step()
-        bar.set_postfix(loss=f"{loss.item():.3f}")
-        if it % conf["val_every"] == 0 or it == conf["iters"]:
-            model.eval()
-            with torch.no_grad():
-                ious = [_losses(*_forward(model, b, conf["prompts"]))[1][:, 0].mean().item() for b in val_batches]
-            val_iou = float(np.mean(ious))
-            history.append({"iter": it, "train_loss": round(loss.item(), 4), "val_iou_mask0": round(val_iou, 4)})
-            if val_iou > best:
-                best, best_state = val_iou, {k: v.clone() for k, v in model.state_dict().items()}
-    model.load_state_dict(best_state)
+        last["loss"], _ = _losses(logits, iou, gt)
+        return last["loss"], {"loss": f"{last['loss'].item():.3f}"}
+
+    def validate(it: int):
+        model.eval()
+        with torch.no_grad():
+            ious = [_losses(*_forward(model, b, conf["prompts"]))[1][:, 0].mean().item() for b in val_batches]
+        val_iou = float(np.mean(ious))
+        return val_iou, {"iter": it, "train_loss": round(last["loss"].item(), 4), "val_iou_mask0": round(val_iou, 4)}
+
+    result = fit(model.parameters(), conf, step, validate,
+                 lambda: {k: v.clone() for k, v in model.state_dict().items()}, "train segmenter", progress)
+    best, history = result.best, result.history
+    model.load_state_dict(result.best_state)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out_dir / "segmenter.pt")
     export(model, out_dir)

@@ -27,10 +27,12 @@ import cv2
 import numpy as np
 
 from annotator.errors import CACHE_ERRORS, warn
-from annotator.geometry import PinholeCamera, project
+from annotator.geometry import PinholeCamera, colmap_to_opencv_pixels, opencv_to_colmap_pixels, project
 from annotator.io.atomic import atomic_dir, write_json
-from annotator.matching import match, retrieval
-from annotator.matching.pipeline import MatchedRecordings
+from annotator.ingest import FrameSet, keyframe_indices, keyframes_within
+from annotator.matching import match
+from annotator.matching.features import FeatureSet
+from annotator.matching.retrieval import RetrievalIndex
 from annotator.warps.homography import Warp
 
 confs = {"default": {"keyframes": 40, "temporal_window": 3, "cross_top_k": 5, "min_pose_inliers": 15,
@@ -66,13 +68,19 @@ class Model3D:
         return pt_idx[inside]
 
 
-def _keyframes(n: int, count: int) -> list[int]:
-    return sorted(set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()))
+@dataclass
+class Inputs:
+    """What the reconstruction reads: the earlier stages' artefacts for every recording."""
+
+    frames: dict[str, FrameSet]
+    features: dict[str, FeatureSet]
+    retrieval: RetrievalIndex
 
 
-def reconstruct(conf: dict, m: MatchedRecordings, out: Path, intrinsics: PinholeCamera | None = None,
+def reconstruct(conf: dict, m: Inputs, out: Path, intrinsics: PinholeCamera | None = None,
                 verbose: bool = False) -> Model3D:
-    """Build (or load from ``out/colmap``) the joint model of all recordings in ``m``; when too
+    """Build (or load from ``out/colmap``) the joint model of all recordings in ``m`` (any object
+    with the fields of :class:`Inputs`, e.g. the matching chain's result); when too
     few keyframes register, retry once with 1.5x the keyframes and a wider temporal window.
     Deterministic for the same inputs (seeded RANSAC and mapper, one mapper thread); the cache is
     keyed on the settings, the intrinsics and every recording's feature cache. COLMAP's own log
@@ -81,7 +89,7 @@ def reconstruct(conf: dict, m: MatchedRecordings, out: Path, intrinsics: Pinhole
 
     work = Path(out) / "colmap"
     key = {"conf": conf, "intrinsics": intrinsics.to_dict() if intrinsics else None,
-           "features": {rec: json.loads((f.root / "index.json").read_text()) for rec, f in sorted(m.features.items())}}
+           "features": {rec: f.key for rec, f in sorted(m.features.items())}, "retrieval": m.retrieval.key}
     if (work / "model.npz").is_file():
         try:
             if json.loads((work / "model.json").read_text()).get("key") == key:
@@ -100,24 +108,25 @@ def reconstruct(conf: dict, m: MatchedRecordings, out: Path, intrinsics: Pinhole
     return model
 
 
-def _reconstruct(conf: dict, m: MatchedRecordings, work: Path, intrinsics: PinholeCamera | None) -> Model3D:
+def _reconstruct(conf: dict, m: Inputs, work: Path, intrinsics: PinholeCamera | None) -> Model3D:
     import pycolmap
 
     shutil.rmtree(work, ignore_errors=True)  # a folder of this run's own temporary output
     (work / "images").mkdir(parents=True)
     names: dict[str, tuple[str, int]] = {}
-    for rec, fs in m.frames.items():
+    for rec, frame_set in m.frames.items():
         (work / "images" / rec).mkdir()
-        for i in _keyframes(len(fs), conf["keyframes"]):
+        for i in keyframes_within(len(frame_set), conf["keyframes"]):
             name = f"{rec}/{i:06d}.png"
-            os.symlink(fs.path(i).resolve(), work / "images" / name)
+            os.symlink(frame_set.path(i).resolve(), work / "images" / name)
             names[name] = (rec, i)
     db_path = work / "database.db"
     pycolmap.Database.open(db_path).close()
     reader = pycolmap.ImageReaderOptions()
-    if intrinsics is not None:  # COLMAP's principal point is +0.5 from OpenCV's
+    if intrinsics is not None:
         reader.camera_model = "PINHOLE"
-        reader.camera_params = f"{intrinsics.fx},{intrinsics.fy},{intrinsics.cx + 0.5},{intrinsics.cy + 0.5}"
+        cx, cy = opencv_to_colmap_pixels([intrinsics.cx, intrinsics.cy])
+        reader.camera_params = f"{intrinsics.fx},{intrinsics.fy},{cx},{cy}"
     else:
         reader.camera_model = "SIMPLE_RADIAL"
     pycolmap.import_images(db_path, work / "images", pycolmap.CameraMode.SINGLE, list(names), reader)
@@ -125,7 +134,7 @@ def _reconstruct(conf: dict, m: MatchedRecordings, work: Path, intrinsics: Pinho
     ids = {im.name: im.image_id for im in db.read_all_images()}
     for name, iid in ids.items():
         rec, i = names[name]
-        db.write_keypoints(iid, (m.features[rec].keypoints(i) + 0.5).astype(np.float32))
+        db.write_keypoints(iid, opencv_to_colmap_pixels(m.features[rec].keypoints(i)).astype(np.float32))
     pairs = _pair_list(conf, m, names)
     for a, b in pairs:
         (ra, ia), (rb, ib) = names[a], names[b]
@@ -162,7 +171,7 @@ def _reconstruct(conf: dict, m: MatchedRecordings, work: Path, intrinsics: Pinho
     return model
 
 
-def _pair_list(conf: dict, m: MatchedRecordings, names: dict[str, tuple[str, int]]) -> list[tuple[str, str]]:
+def _pair_list(conf: dict, m: Inputs, names: dict[str, tuple[str, int]]) -> list[tuple[str, str]]:
     by_rec: dict[str, list[str]] = {}
     for name, (rec, _) in sorted(names.items()):
         by_rec.setdefault(rec, []).append(name)
@@ -171,9 +180,8 @@ def _pair_list(conf: dict, m: MatchedRecordings, names: dict[str, tuple[str, int
         for a in range(len(seq)):
             for b in range(a + 1, min(a + 1 + conf["temporal_window"], len(seq))):
                 pairs.add((seq[a], seq[b]))
-    vocab = retrieval.Vocabulary.learn(retrieval.confs["vlad64"], list(m.features.values()))
     order = sorted(names)
-    g = np.stack([vocab.vlad(m.features[names[n][0]].descriptors(names[n][1])) for n in order])
+    g = np.stack([m.retrieval.descriptors[names[n][0]][names[n][1]] for n in order])
     rec_of = np.array([names[n][0] for n in order])
     sim = g @ g.T
     for a in range(len(order)):
@@ -189,11 +197,12 @@ def _cam_from_world(image) -> np.ndarray:
     return T
 
 
-def _convert(rec_model, names: dict[str, tuple[str, int]], m: MatchedRecordings) -> Model3D:
+def _convert(rec_model, names: dict[str, tuple[str, int]], m: Inputs) -> Model3D:
     cam = next(iter(rec_model.cameras.values()))
     K = cam.calibration_matrix()
     size = m.frames["query"].size
-    camera = PinholeCamera(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) - 0.5, float(K[1, 2]) - 0.5, *size)
+    cx, cy = colmap_to_opencv_pixels(K[:2, 2])
+    camera = PinholeCamera(float(K[0, 0]), float(K[1, 1]), float(cx), float(cy), *size)
     point_ids = sorted(rec_model.points3D.keys())
     index = {pid: k for k, pid in enumerate(point_ids)}
     points = np.array([rec_model.points3D[p].xyz for p in point_ids]) if point_ids else np.zeros((0, 3))
@@ -212,17 +221,17 @@ def _convert(rec_model, names: dict[str, tuple[str, int]], m: MatchedRecordings)
     return model
 
 
-def _register_remaining(conf: dict, rec_model, model: Model3D, m: MatchedRecordings) -> None:
+def _register_remaining(conf: dict, rec_model, model: Model3D, m: Inputs) -> None:
     """Absolute pose of every non-keyframe against the 3-D points of its nearest keyframes."""
     import pycolmap
 
     cam = next(iter(rec_model.cameras.values()))
-    for rec, fs in m.frames.items():
+    for rec, frame_set in m.frames.items():
         keys = sorted(model.poses.get(rec, {}))
         if not keys:
             continue
         feats = m.features[rec]
-        for i in range(len(fs)):
+        for i in range(len(frame_set)):
             if i in model.poses[rec]:
                 continue
             near = sorted(keys, key=lambda k: abs(k - i))[:2]
@@ -238,7 +247,7 @@ def _register_remaining(conf: dict, rec_model, model: Model3D, m: MatchedRecordi
                 pt_ids.append(pt_k[mm[:, 1]])
             if not p2 or sum(len(x) for x in p2) < conf["min_pose_inliers"]:
                 continue
-            p2, p3 = np.concatenate(p2) + 0.5, np.concatenate(p3)
+            p2, p3 = opencv_to_colmap_pixels(np.concatenate(p2)), np.concatenate(p3)
             res = pycolmap.estimate_and_refine_absolute_pose(p2, p3, cam)
             if res is None or res["num_inliers"] < conf["min_pose_inliers"]:
                 continue
@@ -316,7 +325,7 @@ def hull_mask(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray
         return None, model.reason if not model.ok else "query frame not registered"
     views = [v for v in views if model.registered(v[0], v[1])]
     if len(views) > conf["hull_frames"]:
-        views = [views[k] for k in np.linspace(0, len(views) - 1, conf["hull_frames"]).round().astype(int)]
+        views = [views[k] for k in keyframe_indices(len(views), conf["hull_frames"])]
     if len(views) < 2:
         return None, f"object segmented in {len(views)} registered frames (< 2)"
     ids = np.unique(np.concatenate([model.object_points(r, f, kp, mk) for r, f, kp, mk in views]))

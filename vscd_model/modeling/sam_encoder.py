@@ -8,9 +8,10 @@ interpolate).
 
 from __future__ import annotations
 
+import importlib
+import importlib.machinery
 import importlib.util
 import sys
-import types
 from pathlib import Path
 
 import torch
@@ -23,24 +24,27 @@ VIT_B = {"embed_dim": 768, "depth": 12, "num_heads": 12, "global_attn_indexes": 
 PREFIX = "image_encoder."
 
 
-def _segment_anything_modeling():
-    """``segment_anything.modeling`` without the package's top-level imports, which need
-    torchvision (not installable beside this project's CPU torch pin) for code we do not use."""
-    if "segment_anything" not in sys.modules:
-        spec = importlib.util.find_spec("segment_anything")
-        if spec is None:
-            raise InputError("SAM encoders need the segment-anything package (pip install segment-anything)")
-        pkg = types.ModuleType("segment_anything")
-        pkg.__path__ = list(spec.submodule_search_locations)
-        sys.modules["segment_anything"] = pkg
-    import segment_anything.modeling as modeling
+PACKAGE = "vscd_model._segment_anything"  # our private name for the installed segment_anything folder
 
-    return modeling
+
+def segment_anything_module(name: str):
+    """A module of the installed ``segment_anything`` (e.g. "modeling", "build_sam"), imported
+    under a private package name whose ``__init__`` is not run: the package's top level needs
+    torchvision (not installable beside this project's CPU torch pin) for code we do not use.
+    The real ``segment_anything`` name stays untouched for any other importer."""
+    if PACKAGE not in sys.modules:
+        found = importlib.util.find_spec("segment_anything")  # locates the folder without importing it
+        if found is None:
+            raise InputError("SAM encoders need the segment-anything package (pip install segment-anything)")
+        spec = importlib.machinery.ModuleSpec(PACKAGE, None, is_package=True)
+        spec.submodule_search_locations = list(found.submodule_search_locations)
+        sys.modules[PACKAGE] = importlib.util.module_from_spec(spec)
+    return importlib.import_module(f"{PACKAGE}.{name}")
 
 
 def build_vit_b() -> nn.Module:
     """SAM's ViT-B image encoder with the official hyper-parameters (random weights)."""
-    modeling = _segment_anything_modeling()
+    modeling = segment_anything_module("modeling")
     return modeling.ImageEncoderViT(
         depth=VIT_B["depth"], embed_dim=VIT_B["embed_dim"], img_size=1024, mlp_ratio=4,
         norm_layer=lambda d: nn.LayerNorm(d, eps=1e-6), num_heads=VIT_B["num_heads"], patch_size=16,

@@ -17,8 +17,8 @@ from torch import nn
 
 from annotator.errors import InputError
 from annotator.io.atomic import atomic_file
+from annotator.segment.export import SEMANTIC_OUTPUT  # the 128 stride-16 channels, exported by name
 
-SEMANTIC_OUTPUT = "/image_encoder/head/Conv_output_0"  # the 128 stride-16 channels, before the detail concat
 
 
 def make_resizable(segmenter_encoder: Path, out: Path) -> None:

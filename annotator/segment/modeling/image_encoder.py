@@ -36,7 +36,10 @@ class ImageEncoder(nn.Module):
                                   conv_bn(32, 64, stride=2), Residual(64), Residual(64, 2), Residual(64, 4))  # 16
         self.head = nn.Conv2d(64, SEMANTIC_CHANNELS, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(semantic (B, 128, S/16, S/16), detail folded to (B, 128, S/16, S/16))."""
         s4 = self.stem(x)
-        detail = nn.functional.pixel_unshuffle(self.detail(s4), 4)
-        return torch.cat([self.head(self.down(s4)), detail], 1)
+        return self.head(self.down(s4)), nn.functional.pixel_unshuffle(self.detail(s4), 4)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat(self.features(x), 1)

@@ -22,6 +22,7 @@ from annotator.metrics import iou
 from annotator.segment import data
 from annotator.segment.onnx_models import BUNDLED_DIR
 from annotator.segment.predictor import Predictor
+from annotator.synth import splits
 
 
 def _check_held_out(model: str, seed: int, pairs: int) -> None:
@@ -29,12 +30,8 @@ def _check_held_out(model: str, seed: int, pairs: int) -> None:
     card = (BUNDLED_DIR if model == "bundled" else Path(model)) / "model.json"
     if not card.is_file():
         return
-    info = json.loads(card.read_text())
-    for key in ("train_seeds", "train_seeds_hard", "val_seeds"):
-        lo, hi = info.get(key, [0, 0])
-        if seed < hi and lo < seed + pairs:
-            raise InputError(f"seeds {seed}..{seed + pairs - 1} overlap the model's {key.replace('_', ' ')} "
-                             f"{lo}..{hi - 1}; evaluate on other seeds")
+    splits.check_held_out(splits.PairSet("the evaluated frames", seed, pairs, one_per_seed=True),
+                          json.loads(card.read_text()))
 
 
 def evaluate_object(predictor: Predictor, gt: np.ndarray) -> tuple[dict[str, float], list[float]]:

@@ -15,8 +15,9 @@ import numpy as np
 from tqdm import tqdm
 
 from annotator.geometry import PinholeCamera
-from annotator.matching import groundtruth, pipeline
-from annotator.matching.groundtruth import instance_map
+from annotator.matching import chain
+from annotator.synth import groundtruth
+from annotator.synth.groundtruth import instance_map
 from annotator.metrics import iou
 from annotator.io.pairs import read_meta
 from annotator.warps import auto, colmap
@@ -30,48 +31,49 @@ MIN_PIXELS = 100
 def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
     meta = read_meta(pair)
     recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
-    conf = pipeline.confs["default"]
+    conf = chain.confs["default"]
     if meta["size"][0] > conf["ingest"]["max_side"]:
         raise ValueError("evaluation needs working frames at the generated resolution")
-    m = pipeline.main(conf, recs, work, progress=progress)
+    matched = chain.main(conf, recs, work, progress=progress)
     shape = {o["id"]: o["shape"] for o in meta["objects"]}
     # objects each target holds: the auxiliary all changed ones, the reference the disappeared ones
     warpable = {"auxiliary": [o["id"] for o in meta["objects"] if o["change"]],
                 "reference": [o["id"] for o in meta["objects"] if o["change"] == "disappeared"]}
-    size = m.frames["query"].size
-    model = colmap.reconstruct(colmap.confs["default"], m, work, PinholeCamera.from_dict(meta["camera"]))
+    size = matched.frames["query"].size
+    model = colmap.reconstruct(colmap.confs["default"], matched, work, PinholeCamera.from_dict(meta["camera"]))
     out = {"match": {}, "warp": {}, "colmap": {"ok": model.ok, "reason": model.reason,
                                              "registered": {r: len(model.poses.get(r, {})) for r in recs}}}
-    for target, matches in m.matches.items():
+    for target, matches in matched.matches.items():
         nbh = groundtruth.neighbourhoods(groundtruth.overlap_matrix(pair, "query", target))
-        out["match"][target] = {"correct": [fm.target in n for fm, n in zip(matches, nbh)],
-                                "flagged": [fm.flagged for fm in matches]}
-        inst = {r: [instance_map(pair, r, j) for j in range(len(m.frames[r]))] for r in ("auxiliary", "reference")}
+        out["match"][target] = {"correct": [frame_match.target in n for frame_match, n in zip(matches, nbh)],
+                                "flagged": [frame_match.flagged for frame_match in matches]}
+        inst = {r: [instance_map(pair, r, j) for j in range(len(matched.frames[r]))]
+                for r in ("auxiliary", "reference")}
         inst_t = inst[target]
-        kps_t = m.features[target]
+        kps_t = matched.features[target]
         ious = {mode: {"planar": [], "non_planar": []} for mode in MODES}
         views_of: dict[int, list] = {}
-        for fm in matches:
-            if fm.flagged:
+        for frame_match in matches:
+            if frame_match.flagged:
                 continue
-            gt_q = instance_map(pair, "query_auxiliary_state", fm.query)
+            gt_q = instance_map(pair, "query_auxiliary_state", frame_match.query)
             for oid in warpable[target]:
                 q_mask = gt_q == oid
                 if q_mask.sum() < MIN_PIXELS:
                     continue
-                src = next((j for j in fm.neighbourhood if (inst_t[j] == oid).sum() >= MIN_PIXELS), None)
+                src = next((j for j in frame_match.neighbourhood if (inst_t[j] == oid).sum() >= MIN_PIXELS), None)
                 if src is None:
                     continue
                 if oid not in views_of:  # hull views: its masks in the recordings (not the query) that hold it
-                    views_of[oid] = [(r, j, m.features[r].keypoints(j), maps[j] == oid) for r, maps in inst.items()
-                                     for j in range(len(maps))
+                    views_of[oid] = [(r, j, matched.features[r].keypoints(j), maps[j] == oid)
+                                     for r, maps in inst.items() for j in range(len(maps))
                                      if model.registered(r, j) and (maps[j] == oid).sum() >= MIN_PIXELS]
                 views = views_of[oid]
-                vm = m.verifiers[target](fm.query, src)
+                verified = matched.verifiers[target](frame_match.query, src)
                 warps = auto.object_warps(colmap.confs["default"], kps_t.keypoints(src),
-                                          m.features["query"].keypoints(fm.query),
-                                          vm.matches[:, ::-1], src, inst_t[src] == oid, fm.query, size, model, target,
-                                          views)
+                                          matched.features["query"].keypoints(frame_match.query),
+                                          verified.matches[:, ::-1], src, inst_t[src] == oid, frame_match.query, size,
+                                          model, target, views)
                 kind = "planar" if shape[oid] == "flat" else "non_planar"
                 for mode, w in warps.items():
                     ious[mode][kind].append(iou(w.mask, q_mask) if w.mask is not None else 0.0)

@@ -1,5 +1,9 @@
 """Stage: match every query frame to a frame of another recording (auxiliary or reference).
 
+Artefacts: ``<out>/matches/query_to_<target>.json`` (one record per query frame) and
+``query_to_<target>.verified.npz`` (the verified keypoint matches of every pair tried, for the
+warp stages), keyed on the settings, both recordings' features and the retrieval index.
+
 Retrieval proposes candidates (VLAD top-k plus the top candidates of neighbouring query frames),
 each candidate pair is verified geometrically once, and a Viterbi path picks a temporally
 consistent choice. Cost is linear in the recording length: about (k + 4) verifications per
@@ -15,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from annotator.errors import CACHE_ERRORS, warn
-from annotator.io.atomic import write_json
+from annotator.io.atomic import atomic_file, write_json
 from annotator.matching import align, match, retrieval
 from annotator.matching.features import FeatureSet
+from annotator.matching.retrieval import RetrievalIndex
 
 confs = {"default": {"retrieval": retrieval.confs["vlad64"], "match": match.confs["mnn-ratio"],
                      "align": align.confs["viterbi"], "neighbour_frames": 2}}
@@ -38,13 +43,18 @@ class FrameMatch:
 
 
 class PairVerifier:
-    """Verifies (query frame, target frame) pairs once, keeping matches for the warp stages."""
+    """Verifies (query frame, target frame) pairs once, keeping matches for the warp stages:
+    ``saved`` holds those read from the stage's file, ``cache`` those verified in this run."""
 
-    def __init__(self, conf: dict, query: FeatureSet, target: FeatureSet, image_size: tuple[int, int]):
+    def __init__(self, conf: dict, query: FeatureSet, target: FeatureSet, image_size: tuple[int, int],
+                 saved: dict[tuple[int, int], match.VerifiedMatches] | None = None):
         self.conf, self.query, self.target, self.size = conf, query, target, image_size
+        self.saved = saved or {}
         self.cache: dict[tuple[int, int], match.VerifiedMatches] = {}
 
     def __call__(self, i: int, j: int) -> match.VerifiedMatches:
+        if (i, j) in self.saved:
+            return self.saved[(i, j)]
         if (i, j) not in self.cache:
             m = match.match_descriptors(self.conf, self.query.descriptors(i), self.target.descriptors(j))
             self.cache[(i, j)] = match.verify(self.conf, self.query.keypoints(i), self.target.keypoints(j), m,
@@ -88,19 +98,46 @@ def match_frames(conf: dict, query: FeatureSet, target: FeatureSet, g_query: np.
     return out, verifier
 
 
-def save(matches: list[FrameMatch], path: Path, key: dict) -> None:
-    write_json(path, {"key": key, "matches": [asdict(m) for m in matches]})
+def main(conf: dict, query: FeatureSet, target: FeatureSet, index: RetrievalIndex, target_name: str,
+         image_size: tuple[int, int], out: Path) -> tuple[list[FrameMatch], PairVerifier]:
+    """Match every query frame to ``target`` (reused while the inputs are unchanged)."""
+    path = Path(out) / "matches" / f"query_to_{target_name}.json"
+    key = {"conf": conf, "features": [query.key, target.key], "retrieval": index.key}
+    found = _load(path, key)
+    if found is not None:
+        return found[0], PairVerifier(conf["match"], query, target, image_size, found[1])
+    ms, verifier = match_frames(conf, query, target, index.descriptors["query"], index.descriptors[target_name],
+                                image_size)
+    pairs = sorted(verifier.cache)
+    with atomic_file(path.with_suffix(".verified.npz")) as tmp:
+        np.savez(tmp, pairs=np.array(pairs, np.int64).reshape(-1, 2),
+                 sizes=np.array([len(verifier.cache[p].matches) for p in pairs], np.int64),
+                 matches=_compact(np.concatenate([verifier.cache[p].matches for p in pairs]).reshape(-1, 2)),
+                 inliers=np.concatenate([verifier.cache[p].inliers for p in pairs]).astype(bool) if pairs
+                 else np.zeros(0, bool))
+    write_json(path, {"key": key, "matches": [asdict(m) for m in ms]})
+    return ms, verifier
 
 
-def load(path: Path, key: dict) -> list[FrameMatch] | None:
+def _compact(indices: np.ndarray) -> np.ndarray:
+    """Keypoint indices in 16 bits when they fit (they do at the default 2048 keypoints per frame)."""
+    return indices.astype(np.uint16 if indices.size == 0 or indices.max() < 65535 else np.int32)
+
+
+def _load(path: Path, key: dict) -> tuple[list[FrameMatch], dict] | None:
     if not path.is_file():
         return None
     try:
         d = json.loads(path.read_text())
         if d.get("key") != key:
             return None
-        return [FrameMatch(**{**m, "candidates": {int(k): v for k,
-                                                  v in m["candidates"].items()}}) for m in d["matches"]]
+        ms = [FrameMatch(**{**m, "candidates": {int(k): v for k, v in m["candidates"].items()}}) for m in d["matches"]]
+        v = np.load(path.with_suffix(".verified.npz"))
+        bounds = np.concatenate([[0], np.cumsum(v["sizes"])])
+        indices = v["matches"].astype(np.int64)
+        saved = {(int(i), int(j)): match.VerifiedMatches(indices[a:b], v["inliers"][a:b])
+                 for (i, j), a, b in zip(v["pairs"], bounds[:-1], bounds[1:])}
+        return ms, saved
     except CACHE_ERRORS:
         warn(f"{path}: corrupt match cache; matching again")
         return None

@@ -1,0 +1,1 @@
+"""Evaluation harnesses: each component against exact ground truth (``annotate eval ...``)."""
