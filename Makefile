@@ -13,14 +13,16 @@ $(BIN)/annotate: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $@
 
+EX := examples/pair_0000
 demo: $(BIN)/annotate
-	$(BIN)/annotate ingest examples/pair_0000/reference.mp4 --out demo_out --keyframes 32
-	$(BIN)/annotate match --query examples/pair_0000/query.mp4 --target examples/pair_0000/auxiliary.mp4 \
-		--out demo_out/match --reconstruct --intrinsics 277.128,277.128,159.5,119.5 > demo_out/match.txt
-	grep -v '^{' demo_out/match.txt
-	$(BIN)/annotate -q predict --ref examples/pair_0000/reference.mp4 --query examples/pair_0000/query.mp4 \
-		--out demo_out/predict --keyframes 32 | grep -v '^{'
-	$(BIN)/annotate -q score --labels examples/pair_0000 --pred demo_out/predict | grep -v '^{'
+	$(BIN)/annotate pair --query $(EX)/query.mp4 --aux $(EX)/auxiliary.mp4 --ref $(EX)/reference.mp4 \
+		--prompts $(EX)/prompts.json --intrinsics 277.128,277.128,159.5,119.5 --out demo_out/pair | grep -v '^{'
+	@echo "== the bundled VSCDNet scored against the labels just made"
+	$(BIN)/annotate -q score --labels demo_out/pair/labels --model bundled --ref $(EX)/reference.mp4 \
+		--query $(EX)/query.mp4 --out demo_out/predict | grep -v '^{'
+	@echo "== the labels scored against the example's exact ground truth"
+	$(BIN)/annotate -q score --labels $(EX) --pred demo_out/pair/labels | grep -v '^{'
+	@echo "review: .venv/bin/annotate review demo_out/pair   (the Rerun viewer)"
 
 test: $(BIN)/annotate
 	$(BIN)/ruff check .
@@ -34,6 +36,7 @@ bench: $(BIN)/annotate
 example: $(BIN)/annotate
 	rm -rf examples/pair_0000
 	$(BIN)/annotate -q synth --out examples --pairs 1 --seed 7 --frames 60-70
+	$(BIN)/python -c "from annotator.eval.labels import write_oracle_prompts; write_oracle_prompts('$(EX)')"
 
 clean:
 	rm -rf demo_out

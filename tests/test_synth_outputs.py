@@ -70,7 +70,7 @@ def test_hard_preset_nuisances_change_pixels_not_labels(tmp_path):
 
 def test_export_to_the_papers_layout(tmp_path, video_pair):
     meta = load_meta(video_pair)
-    (space,) = export.main(video_pair, tmp_path / "root", split="test", progress=False)
+    (space,) = export.main(export.generated_spaces(video_pair), tmp_path / "root", split="test", progress=False)
     assert space == tmp_path / "root" / "test" / video_pair.name
     nq = meta["recordings"]["query"]["frames"]
     ref = sorted((space / "scene0_frames").iterdir())

@@ -22,19 +22,26 @@ BUNDLED_DIR = Path(__file__).parent / "bundled"
 WEIGHTS, CARD = "weights.pt", "model.json"
 
 
+def _segmenter_encoder(spec: dict, root: Path | None) -> torch.nn.Module:
+    path = Path(spec["onnx"])
+    path = path if path.is_absolute() or root is None else root / path
+    if not path.is_file():
+        raise InputError(f"{path}: the model's encoder file is missing; copy the whole model folder")
+    return SegmenterEncoder(path, spec["input_size"], spec["scale"])
+
+
+encoder_registry = {  # model.json's encoder name -> builder(spec, model folder), as SAM's sam_model_registry
+    "segmenter": _segmenter_encoder,
+    "small": lambda spec, root: SmallConvEncoder(spec["embed_dim"], tuple(spec["widths"]), spec["input_size"]),
+    "sam_vit_b": lambda spec, root: SamViTEncoder.from_checkpoint(spec["checkpoint"], spec.get("input_size", 1024)),
+}
+
+
 def build_encoder(spec: dict, root: Path | None = None) -> torch.nn.Module:
     """The encoder a model.json describes; relative files are looked up in the model folder ``root``."""
-    if spec["name"] == "segmenter":
-        path = Path(spec["onnx"])
-        path = path if path.is_absolute() or root is None else root / path
-        if not path.is_file():
-            raise InputError(f"{path}: the model's encoder file is missing; copy the whole model folder")
-        return SegmenterEncoder(path, spec["input_size"], spec["scale"])
-    if spec["name"] == "small":
-        return SmallConvEncoder(spec["embed_dim"], tuple(spec["widths"]), spec["input_size"])
-    if spec["name"] == "sam_vit_b":
-        return SamViTEncoder.from_checkpoint(spec["checkpoint"], spec.get("input_size", 1024))
-    raise InputError(f"unknown encoder {spec['name']!r}; choose 'segmenter', 'small' or 'sam_vit_b'")
+    if spec["name"] not in encoder_registry:
+        raise InputError(f"unknown encoder {spec['name']!r}; choose one of {sorted(encoder_registry)}")
+    return encoder_registry[spec["name"]](spec, root)
 
 
 def build_model(model_conf: dict, switches: Switches = Switches(), root: Path | None = None) -> VSCDNet:

@@ -14,7 +14,7 @@ import os
 import signal
 import sys
 
-from annotator.cli import data, matching, model, segmenter
+from annotator.cli import data, label, matching, model, segmenter
 from annotator.errors import InputError
 
 
@@ -29,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
               for name, text in (("train", "train the project's own models"),
                                  ("eval", "measure a component against exact ground truth"),
                                  ("bench", "benchmarks that print figures"))}
+    label.add_commands(sub, groups["eval"], groups["bench"])
     data.add_commands(sub, groups["bench"])
     model.add_commands(sub, groups["train"], groups["eval"], groups["bench"])
     matching.add_commands(sub, groups["eval"], groups["bench"])

@@ -28,15 +28,16 @@ def cmd_synth(args) -> None:
                           force=args.force)
     print(f"{len(pairs)} pair(s) in {args.out}")
     if args.export_paper:
-        export.main(args.out, args.export_paper, progress=not args.quiet, force=args.force)
+        export.main(export.generated_spaces(args.out), args.export_paper, progress=not args.quiet, force=args.force)
         print(f"exported to {args.export_paper} (the paper's public code layout)")
 
 
 def cmd_export_paper(args) -> None:
     from annotator.synth import export
 
-    opt.check_output(args.out, [args.data])
-    spaces = export.main(args.data, args.out, split=args.split, progress=not args.quiet, force=args.force)
+    opt.check_output(args.out, [args.data or args.labels])
+    spaces = export.generated_spaces(args.data) if args.data else [export.labelled_space(args.labels)]
+    spaces = export.main(spaces, args.out, split=args.split, progress=not args.quiet, force=args.force)
     print(f"{len(spaces)} space(s) written under {args.out / args.split}")
 
 
@@ -94,8 +95,11 @@ def add_commands(sub, bench) -> None:
     opt.add_force(p)
     p.set_defaults(func=cmd_synth)
 
-    p = sub.add_parser("export-paper", help="export generated pairs to the paper's public code layout")
-    p.add_argument("--data", type=Path, required=True, help="folder of generated pairs (or one pair)")
+    p = sub.add_parser("export-paper",
+                       help="export generated pairs or annotate pair's labels to the paper's code layout")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--data", type=Path, help="folder of generated pairs (or one pair)")
+    g.add_argument("--labels", type=Path, help="the labels folder annotate pair wrote (OUT/labels)")
     p.add_argument("--out", type=Path, required=True, help="dataset root to write")
     p.add_argument("--split", default="test", choices=["train", "test"])
     opt.add_force(p)

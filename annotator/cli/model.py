@@ -157,7 +157,8 @@ def add_commands(sub, train, evaluate, bench) -> None:
     t.add_argument("--out", type=Path, required=True, help="folder for weights.pt and model.json")
     t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
     opt.add_cache(t, "vscd", "generated and packed training pairs")
-    t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small", help="frame encoder")
+    t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small",
+                   help="frame encoder trained from scratch or loaded (the bundled conf uses the segmenter's)")
     t.add_argument("--sam-checkpoint", type=Path, help="sam_vit_b_01ec64.pth (with --encoder sam_vit_b; kept frozen)")
     t.add_argument("--input-size", type=opt.integer(64, 2048),
                    help="input resolution of the SAM encoder (default 1024)")

@@ -42,16 +42,19 @@ def palette() -> list[int]:
 class LabelWriter:
     """Writes one label folder frame by frame; ``labels.json`` is written last by ``close``."""
 
-    def __init__(self, out_dir: Path, size: tuple[int, int], objects: dict[int, dict], source: str):
+    def __init__(self, out_dir: Path, size: tuple[int, int], objects: dict[int, dict], source: str,
+                 extra: dict | None = None):
         self.out = Path(out_dir)
         (self.out / "masks").mkdir(parents=True, exist_ok=True)
         (self.out / "instances").mkdir(parents=True, exist_ok=True)
-        self.size, self.objects, self.source = size, objects, source
+        self.size, self.objects, self.source, self.extra = size, objects, source, extra or {}
         self.frames: list[dict] = []
         self._palette = palette()
 
-    def add(self, frame: int, instances: np.ndarray, mask: np.ndarray | None = None) -> None:
-        """``instances``: (H, W) ids of changed objects (0 = none); ``mask`` defaults to ids > 0."""
+    def add(self, frame: int, instances: np.ndarray, mask: np.ndarray | None = None,
+            details: dict | None = None) -> None:
+        """``instances``: (H, W) ids of changed objects (0 = none); ``mask`` defaults to ids > 0;
+        ``details`` (how the frame was labelled) go into its labels.json entry."""
         if instances.shape[::-1] != tuple(self.size):
             raise ValueError(f"label of frame {frame} is {instances.shape[::-1]}, expected {self.size}")
         if instances.max(initial=0) > 255:
@@ -67,10 +70,10 @@ class LabelWriter:
             img.save(tmp)
         present, counts = np.unique(ids[ids > 0], return_counts=True)
         self.frames.append({"frame": int(frame), "name": name,
-                            "objects": {str(int(i)): int(c) for i, c in zip(present, counts)}})
+                            "objects": {str(int(i)): int(c) for i, c in zip(present, counts)}, **(details or {})})
 
     def close(self) -> Path:
-        meta = {"version": LABELS_VERSION, "source": self.source, "size": list(self.size),
+        meta = {"version": LABELS_VERSION, "source": self.source, "size": list(self.size), **self.extra,
                 "objects": {str(k): v for k, v in self.objects.items()},
                 "frames": sorted(self.frames, key=lambda f: f["frame"])}
         write_json(self.out / "labels.json", meta)

@@ -33,9 +33,16 @@ class MatchedRecordings:
 
 
 def main(conf: dict, recordings: dict[str, Path], out: Path, targets=("auxiliary", "reference"),
-         progress: bool = True) -> MatchedRecordings:
-    """``recordings`` maps "query" and each target name to a video or folder."""
-    frame_sets = {name: ingest.main(conf["ingest"], path, out, name=name, progress=progress)
+         progress: bool = True, query_sampling: dict | None = None) -> MatchedRecordings:
+    """``recordings`` maps "query" and each target name to a video or folder; ``query_sampling``
+    (e.g. {"stride": 5} or {"keyframes": 32}) samples the query only, the targets keep every frame."""
+    def ingest_conf(name: str) -> dict:
+        if name != "query" or not query_sampling:
+            return conf["ingest"]
+        return {**{k: v for k, v in conf["ingest"].items() if k not in ("stride", "every_s", "keyframes")},
+                **query_sampling}
+
+    frame_sets = {name: ingest.main(ingest_conf(name), path, out, name=name, progress=progress)
                   for name, path in recordings.items()}
     sizes = {f.size for f in frame_sets.values()}
     if len(sizes) > 1:

@@ -12,36 +12,67 @@ its mask file pattern must read ``.png``.
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 from tqdm import tqdm
 
+from annotator.errors import InputError
 from annotator.io.atomic import atomic_dir, check_replaceable, write_image
 from annotator.io.labels import LabelSet
 from annotator.io.recording import open_recording
 from annotator.io.pairs import find_pairs, read_meta
 
 
-def main(data_dir: Path, out_root: Path, split: str = "test", progress: bool = True, force: bool = False) -> list[Path]:
-    data_dir, out_root = Path(data_dir), Path(out_root)
-    pairs = find_pairs(data_dir)
-    for pair in pairs:  # every space is checked before any is written
-        check_replaceable(out_root / split / pair.name, "export-paper", force)
+@dataclass
+class Space:
+    """One directed pair to export: the recordings and the labels of the query."""
+
+    name: str
+    reference: Path
+    query: Path
+    labels: LabelSet
+
+
+def generated_spaces(data_dir: Path) -> list[Space]:
     spaces = []
-    for pair in tqdm(pairs, desc="export", disable=not progress):
+    for pair in find_pairs(data_dir):
         meta = read_meta(pair)
-        labels = LabelSet.open(pair / "gt")
-        space = out_root / split / f"{pair.name}"
-        with atomic_dir(space, "export-paper", force) as tmp:
-            for scene, rec in ((0, "reference"), (1, "query")):
+        spaces.append(Space(pair.name, pair / meta["recordings"]["reference"]["path"],
+                            pair / meta["recordings"]["query"]["path"], LabelSet.open(pair / "gt")))
+    return spaces
+
+
+def labelled_space(labels_dir: Path) -> Space:
+    """The labels ``annotate pair`` wrote (their labels.json names the recordings)."""
+    labels = LabelSet.open(labels_dir)
+    index = json.loads((Path(labels_dir) / "labels.json").read_text())
+    if not index.get("reference") or not index.get("query"):
+        raise InputError(f"{labels_dir}: these labels name no reference recording; the paper's layout needs one "
+                         "(run annotate pair with --ref)")
+    return Space(Path(labels_dir).resolve().parent.name, Path(index["reference"]), Path(index["query"]), labels)
+
+
+def main(spaces: list[Space], out_root: Path, split: str = "test", progress: bool = True,
+         force: bool = False) -> list[Path]:
+    out_root = Path(out_root)
+    for space in spaces:  # every space is checked before any is written
+        check_replaceable(out_root / split / space.name, "export-paper", force)
+    written = []
+    for space in tqdm(spaces, desc="export", disable=not progress):
+        final = out_root / split / space.name
+        with atomic_dir(final, "export-paper", force) as tmp:
+            for scene, recording in ((0, space.reference), (1, space.query)):
                 folder = tmp / f"scene{scene}_frames"
                 folder.mkdir()
-                for i, rgb in open_recording(pair / meta["recordings"][rec]["path"]).frames():
+                for i, rgb in open_recording(recording).frames():
                     write_image(folder / f"scene{scene}_{i:04d}.jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 95])
             masks = tmp / "change_mask_scene0_to_scene1_frames"
             masks.mkdir()
-            for f in labels.frames:
-                write_image(masks / f"change_mask_scene0_to_scene1_{f:04d}.png", labels.mask(f).astype("uint8") * 255)
-        spaces.append(space)
-    return spaces
+            for f in space.labels.frames:
+                write_image(masks / f"change_mask_scene0_to_scene1_{f:04d}.png",
+                            space.labels.mask(f).astype("uint8") * 255)
+        written.append(final)
+    return written

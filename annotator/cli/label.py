@@ -1,0 +1,118 @@
+"""Commands of the labelling job: ``pair``, ``review``, ``eval labels``."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+from annotator.cli import options as opt
+from annotator.errors import InputError
+
+
+def cmd_pair(args) -> None:
+    from pipelines.pair import pipeline
+
+    opt.check_output(args.out, [args.ref, args.query, args.aux, args.prompts])
+    if args.segmenter != "bundled" and not Path(args.segmenter).exists():
+        raise InputError(f"{args.segmenter}: no such segmenter; pass 'bundled' or your ONNX export's folder or file")
+    sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
+    inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.warp, args.intrinsics,
+                             sampling)
+    result = pipeline.main(pipeline.confs["default"], inputs, args.out, progress=not args.quiet, force=args.force,
+                           verbose=args.verbose)
+    print(pipeline.table(result.summary))
+    print(json.dumps(result.summary))
+    if args.spawn:
+        from annotator.label import review
+
+        review.spawn(Path(result.summary["review"]))
+
+
+def cmd_review(args) -> None:
+    from annotator.label import review
+
+    path = args.run / "review.rrd" if args.run.is_dir() else args.run
+    if not path.is_file():
+        raise InputError(f"{args.run}: no review.rrd; pass the --out folder of 'annotate pair'")
+    review.spawn(path)
+    print(f"opened {path} in the Rerun viewer")
+
+
+def cmd_eval_labels(args) -> None:
+    from annotator.eval import labels
+    from annotator.io.pairs import find_pairs
+    from annotator.synth import generate
+
+    if args.work:
+        opt.check_output(args.work, [args.data])
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.work or Path(tmp)
+        pairs = find_pairs(args.data) if args.data else generate.main(
+            generate.make_conf(args.preset), work / "pairs", pairs=args.pairs, seed=args.seed, progress=not args.quiet)
+        result = labels.main(pairs, work / "runs", args.mode, args.warp, args.segmenter, progress=not args.quiet)
+    if not args.json:
+        print(labels.table(result))
+    print(json.dumps(result))
+
+
+def cmd_bench_pair(args) -> None:
+    from annotator.bench import pair
+
+    if args.work:
+        opt.check_output(args.work)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = [pair.main(n, args.size, args.changes, args.seed, args.warp, args.work or Path(tmp), not args.quiet)
+                for n in args.lengths]
+    for row in rows:
+        print(pair.table(row))
+    print(json.dumps({"pair_benchmark": rows}))
+
+
+def add_commands(sub, evaluate, bench) -> None:
+    from annotator.label.union import WARPS
+
+    p = sub.add_parser("pair", help="label a reference / query / auxiliary triple (warp-and-segment) with a review",
+                       description="Match the recordings, segment and propagate the prompted objects, warp the "
+                                   "disappeared ones into the query, and write OUT/labels (masks, instances, "
+                                   "labels.json, coco.json) and OUT/review.rrd; caches under OUT/work are reused.")
+    p.add_argument("--query", type=Path, required=True, help="query video or image folder")
+    p.add_argument("--aux", type=Path, required=True, help="auxiliary recording (every object of both visits)")
+    p.add_argument("--ref", type=Path, help="reference recording (for objects no auxiliary frame sees)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--prompts", type=Path, help="the prompts file (README: 'The prompts file')")
+    p.add_argument("--warp", choices=WARPS, default="auto",
+                   help="how disappeared objects reach the query (default auto)")
+    p.add_argument("--segmenter", default="bundled", help="'bundled' or your SAM / SAM2 ONNX export (folder or file)")
+    p.add_argument("--intrinsics", type=opt.intrinsics, metavar="FX,FY,CX,CY",
+                   help="pinhole intrinsics at the source resolution (else COLMAP estimates them)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--stride", type=opt.COUNT, help="label every N-th query frame (default: every frame)")
+    g.add_argument("--keyframes", type=opt.COUNT, metavar="T", help="label T query keyframes: linspace(0, L-1, T)")
+    p.add_argument("--spawn", action="store_true", help="open the review in the Rerun viewer when done")
+    opt.add_force(p)
+    p.set_defaults(func=cmd_pair)
+
+    p = sub.add_parser("review", help="open a finished 'annotate pair' run in the Rerun viewer")
+    p.add_argument("run", type=Path, help="the --out folder of 'annotate pair' (or its review.rrd)")
+    p.set_defaults(func=cmd_review)
+
+    e = evaluate.add_parser("labels", help="annotate pair on generated pairs against their exact ground truth")
+    opt.add_held_out_pairs(e, 3)
+    e.add_argument("--mode", choices=["oracle"], default="oracle",
+                   help="oracle: one box per changed object, on the frame where it is largest")
+    e.add_argument("--warp", choices=WARPS, default="auto")
+    e.add_argument("--segmenter", default="bundled")
+    e.add_argument("--data", type=Path, help="label these generated pairs instead of generating")
+    e.add_argument("--work", type=Path, help="keep pairs and runs here (reruns reuse them)")
+    opt.add_json(e)
+    e.set_defaults(func=cmd_eval_labels)
+
+    b = bench.add_parser("pair", help="query frames per second of annotate pair, per stage, and peak memory")
+    b.add_argument("--lengths", type=opt.int_list(10, 100_000), default=[100, 300], help="frames per recording")
+    b.add_argument("--size", type=opt.size, default=[640, 480])
+    b.add_argument("--changes", type=opt.integer(0, 200), default=10, help="changed objects")
+    b.add_argument("--warp", choices=WARPS, default="homography")
+    opt.add_seed(b)
+    b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")
+    b.set_defaults(func=cmd_bench_pair)

@@ -1,0 +1,51 @@
+"""COCO-RLE labels (``labels/coco.json``): one image per query frame, one annotation per frame
+and object, categories appeared / disappeared; encoded with pycocotools and checked by decoding
+every mask back (RLE is column-major: a transposed mask would still "encode")."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from annotator.io.atomic import write_json
+from annotator.io.labels import frame_name
+
+CATEGORIES = [{"id": 1, "name": "appeared", "supercategory": "change"},
+              {"id": 2, "name": "disappeared", "supercategory": "change"}]
+CATEGORY = {"appeared": 1, "disappeared": 2}
+
+
+def encode(mask: np.ndarray) -> dict:
+    from pycocotools import mask as rle
+
+    code = rle.encode(np.asfortranarray(mask.astype(np.uint8)))
+    return {"size": [int(v) for v in code["size"]], "counts": code["counts"].decode("ascii")}
+
+
+def decode(code: dict) -> np.ndarray:
+    from pycocotools import mask as rle
+
+    return rle.decode({"size": code["size"], "counts": code["counts"].encode("ascii")}).astype(bool)
+
+
+def write(path: Path, frames: list[tuple[int, np.ndarray]], kinds: dict[int, str]) -> dict:
+    """``frames``: (query frame number, instance ids at the query's resolution) per labelled frame."""
+    images, annotations = [], []
+    for frame, ids in frames:
+        h, w = ids.shape
+        images.append({"id": int(frame), "file_name": f"{frame_name(frame)}.png", "width": int(w), "height": int(h)})
+        for oid in (int(v) for v in np.unique(ids) if v):
+            mask = ids == oid
+            code = encode(mask)
+            if not np.array_equal(decode(code), mask):
+                raise RuntimeError(f"COCO-RLE round trip failed for frame {frame}, object {oid}")
+            ys, xs = np.nonzero(mask)
+            annotations.append({"id": len(annotations) + 1, "image_id": int(frame), "object_id": oid,
+                                "category_id": CATEGORY[kinds[oid]], "segmentation": code, "area": int(mask.sum()),
+                                "bbox": [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
+                                         int(ys.max() - ys.min() + 1)], "iscrowd": 0})
+    coco = {"info": {"description": "VSCD change labels (annotate pair)"}, "images": images,
+            "annotations": annotations, "categories": CATEGORIES}
+    write_json(path, coco)
+    return coco

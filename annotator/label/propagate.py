@@ -1,0 +1,221 @@
+"""Prompts → object tracks: one prompt on one frame is enough.
+
+From each prompted frame the object is carried to the neighbouring frame by the motion of the
+local features inside its box (a RANSAC similarity between the two frames' matched keypoints;
+the whole frame's motion where the box holds too few), and the segmenter is prompted again there
+with the moved box. A prompt on a later frame replaces the propagated mask from that frame on.
+Propagation stops where the object leaves the view, the features lose it, the segmenter's
+predicted IoU collapses, or the mask jumps in size. Every recording is swept once forward and
+once backward, all its objects together, so each frame is embedded at most twice.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from annotator.ingest import FrameSet
+from annotator.label.prompts import FramePrompt, ObjectPrompt, Prompts
+from annotator.label.tracks import MaskSource, ObjectTrack
+from annotator.matching import match
+from annotator.matching.features import FeatureSet
+from annotator.segment.predictor import Predictor
+
+confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
+                     "max_area_change": 4.0, "min_box_px": 4, "match": match.confs["mnn-ratio"]}}
+
+
+def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
+
+
+def _grow(box, margin: float, size: tuple[int, int]):
+    x0, y0, x1, y1 = box
+    dx, dy = margin * (x1 - x0), margin * (y1 - y0)
+    w, h = size
+    return max(0.0, x0 - dx), max(0.0, y0 - dy), min(float(w), x1 + dx), min(float(h), y1 + dy)
+
+
+class _Motion:
+    """Feature matches between two working frames of one recording (computed once per pair)."""
+
+    def __init__(self, conf: dict, features: FeatureSet):
+        self.conf, self.features, self.cache = conf, features, {}
+
+    def __call__(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        if (a, b) not in self.cache:
+            m = match.match_descriptors(self.conf["match"], self.features.descriptors(a), self.features.descriptors(b))
+            self.cache[(a, b)] = (self.features.keypoints(a)[m[:, 0]], self.features.keypoints(b)[m[:, 1]])
+        return self.cache[(a, b)]
+
+    def move_box(self, box, a: int, b: int, size: tuple[int, int]) -> tuple[tuple | None, str]:
+        """``box`` of frame a carried into frame b, or None with the reason."""
+        src, dst = self(a, b)
+        x0, y0, x1, y1 = _grow(box, self.conf["box_margin"], size)
+        inside = (src[:, 0] >= x0) & (src[:, 0] < x1) & (src[:, 1] >= y0) & (src[:, 1] < y1)
+        for sel in (inside, np.ones(len(src), bool)):  # the object's own features, else the frame's
+            if sel.sum() >= self.conf["min_matches"]:
+                M, inl = cv2.estimateAffinePartial2D(src[sel], dst[sel], method=cv2.RANSAC,
+                                                     ransacReprojThreshold=self.conf["ransac_px"])
+                if M is not None and inl.sum() >= self.conf["min_matches"]:
+                    corners = np.array([[box[0], box[1]], [box[2], box[1]], [box[0], box[3]], [box[2], box[3]]])
+                    moved = corners @ M[:, :2].T + M[:, 2]
+                    return (*moved.min(0), *moved.max(0)), ""
+        return None, "the features lost it"
+
+
+def _visible(box, size, conf) -> tuple[tuple | None, str]:
+    w, h = size
+    x0, y0, x1, y1 = box
+    area = max(x1 - x0, 0) * max(y1 - y0, 0)
+    cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    seen = max(cx1 - cx0, 0) * max(cy1 - cy0, 0)
+    if area <= 0 or seen / area < conf["min_visible"] or min(cx1 - cx0, cy1 - cy0) < conf["min_box_px"]:
+        return None, "it left the view"
+    return (cx0, cy0, cx1, cy1), ""
+
+
+def _scaled(p: FramePrompt, sx: float, sy: float) -> FramePrompt:
+    box = None if p.box is None else (p.box[0] * sx, p.box[1] * sy, p.box[2] * sx, p.box[3] * sy)
+    return FramePrompt(p.frame, box, tuple((x * sx, y * sy) for x, y in p.points), p.labels)
+
+
+def _predict(predictor: Predictor, prompt: FramePrompt, size) -> tuple[np.ndarray, float]:
+    box = None if prompt.box is None else np.array(prompt.box, np.float32)
+    points = np.array(prompt.points, np.float32).reshape(-1, 2) if prompt.points else None
+    labels = np.array(prompt.labels, np.float32) if prompt.points else None
+    single = box is not None  # a box is unambiguous; clicks alone get SAM's three masks, best by score
+    pred = predictor.predict(point_coords=points, point_labels=labels, box=box, multimask_output=not single)
+    k = pred.best
+    mask = pred.masks[k]
+    if prompt.box is not None:  # nothing outside the prompted box (+ margin) belongs to the object
+        x0, y0, x1, y1 = (int(round(v)) for v in _grow(prompt.box, 0.05, size))
+        keep = np.zeros_like(mask)
+        keep[y0:y1, x0:x1] = True
+        mask = mask & keep
+    return mask, float(pred.scores[k])
+
+
+def working_frame(frames: FrameSet, source_frame: int) -> int:
+    """The working frame nearest to a source frame number."""
+    idx = np.asarray(frames.source_indices)
+    return int(np.abs(idx - source_frame).argmin())
+
+
+def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: FeatureSet,
+              objects: list[ObjectPrompt], progress: bool = True) -> list[ObjectTrack]:
+    """Tracks of ``objects`` (all prompted in the recording ``frames``)."""
+    sx, sy = frames.size[0] / frames.source_size[0], frames.size[1] / frames.source_size[1]
+    prompts = {o.id: {working_frame(frames, p.frame): _scaled(p, sx, sy) for p in o.prompts} for o in objects}
+    tracks = {o.id: ObjectTrack(o.id, o.kind, o.recording, source="prompt", prompt_frames=sorted(prompts[o.id]),
+                                label=o.label) for o in objects}
+    motion = _Motion(conf, features)
+    embedded = {"frame": None}
+
+    def embed(f: int):
+        if embedded["frame"] != f:
+            predictor.set_image(np.ascontiguousarray(frames.image(f)))
+            embedded["frame"] = f
+
+    def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
+        """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded)."""
+        moved, why = motion.move_box(box, prev, f, frames.size)
+        if moved is not None:
+            moved, why = _visible(moved, frames.size, conf)
+        if moved is None:
+            track.stops.append(f"frame {frames.source_indices[f]}: {why}")
+            return None
+        embed(f)
+        mask, score = _predict(predictor, FramePrompt(f, moved), frames.size)
+        before = track.masks[prev].sum()
+        why = ("the predicted IoU collapsed" if score < conf["min_iou"] else "the mask vanished" if not mask.any()
+               else "the mask jumped in size" if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1)
+               <= conf["max_area_change"] else "")
+        if why:
+            track.stops.append(f"frame {frames.source_indices[f]}: {why} (predicted IoU {score:.2f})")
+            return None
+        track.masks[f], track.scores[f] = mask, score
+        return box_of(mask)
+
+    n = len(frames)
+    bar = tqdm(total=2 * n, desc=f"propagate {frames.name}", unit="frame", disable=not progress, leave=False)
+    state: dict[int, tuple] = {}  # object -> its box in the previous frame of the sweep
+    for f in range(n):  # forward from each object's first prompt, re-anchored at every prompt
+        for oid, track in tracks.items():
+            if f in prompts[oid]:
+                embed(f)
+                track.masks[f], track.scores[f] = _predict(predictor, prompts[oid][f], frames.size)
+                state[oid] = box_of(track.masks[f])
+                if state[oid] is None:
+                    track.stops.append(f"frame {frames.source_indices[f]}: the prompt gave an empty mask")
+                    del state[oid]
+            elif oid in state:
+                state[oid] = step(track, state[oid], f - 1, f)
+                if state[oid] is None:
+                    del state[oid]
+        bar.update()
+    state = {}
+    for f in range(n - 1, -1, -1):  # backward from each object's first prompt
+        for oid, track in tracks.items():
+            first = min(prompts[oid])
+            if f == first and f in track.masks:
+                state[oid] = box_of(track.masks[f])
+            elif f < first and oid in state:
+                state[oid] = step(track, state[oid], f + 1, f)
+                if state[oid] is None:
+                    del state[oid]
+        bar.update()
+    bar.close()
+    return list(tracks.values())
+
+
+class PromptSource(MaskSource):
+    """Tracks from a person's prompts, propagated by the segmenter; each object is cached under
+    ``cache/<id>.npz`` with a key of its prompts, the segmenter, the frames and the settings, so
+    a rerun with an edited prompts file recomputes only the objects it touches."""
+
+    name = "prompt"
+
+    def __init__(self, conf: dict, prompts: Prompts, segmenter: str, features: dict[str, FeatureSet], cache: Path,
+                 progress: bool = True):
+        self.conf, self.prompts, self.segmenter = conf, prompts, segmenter
+        self.features, self.cache, self.progress = features, Path(cache), progress
+        self.recomputed: list[int] = []
+
+    def _segmenter_key(self) -> str:
+        from annotator.segment.onnx_models import BUNDLED_DIR
+
+        root = BUNDLED_DIR if self.segmenter == "bundled" else Path(self.segmenter)
+        files = sorted(root.glob("*.onnx")) if root.is_dir() else [root]
+        return json.dumps([[str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns] for f in files if f.exists()])
+
+    def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
+        objects = [o for o in self.prompts.objects if o.id not in self.prompts.remove]
+        seg_key = self._segmenter_key()
+        keys = {o.id: json.dumps([o.key(), seg_key, frames[o.recording].root.name,
+                                  json.loads((frames[o.recording].root / "index.json").read_text())["key"],
+                                  self.conf], sort_keys=True, default=str) for o in objects}
+        done, todo = {}, []
+        for o in objects:
+            base = ObjectTrack(o.id, o.kind, o.recording, source=self.name, label=o.label)
+            cached = ObjectTrack.load(self.cache / f"{o.id}.npz", keys[o.id], base)
+            if cached is None:
+                todo.append(o)
+            else:
+                done[o.id] = cached
+        if todo:
+            predictor = Predictor(self.segmenter)
+            for rec in sorted({o.recording for o in todo}):
+                group = [o for o in todo if o.recording == rec]
+                for track in propagate(self.conf, predictor, frames[rec], self.features[rec], group, self.progress):
+                    track.save(self.cache / f"{track.id}.npz", keys[track.id])
+                    done[track.id] = track
+        self.recomputed = [o.id for o in todo]
+        return [done[o.id] for o in objects]

@@ -1,0 +1,130 @@
+"""The review recording (``review.rrd``, Rerun): per query frame, on one ``frame`` timeline,
+
+    query/image, query/label       the query frame and its label (appeared green, disappeared red;
+                                   class 0 transparent), query/boxes: each object's box and id
+    query/warped/<id>              a disappeared object's warped mask from every source, before
+                                   the majority vote (query/warped/<id>/<k>)
+    auxiliary/…, reference/…       the matched frame of each recording with the objects' masks there
+    metrics/per_frame/…            match confidence, label area, flag count; metrics/inliers/…:
+                                   a reviewer scrolls the time series to the bad frames
+    world/…                        with a reconstruction: the 3-D points and every registered
+                                   camera of the three recordings
+
+with a blueprint that lays this out. ``annotate review DIR`` opens it in the viewer.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from annotator.io.atomic import atomic_file
+
+APPEARED, DISAPPEARED = (40, 200, 90), (230, 60, 60)
+JPEG_QUALITY = 85
+
+
+def _context(tracks) -> list:
+    import rerun as rr
+
+    infos = [rr.AnnotationInfo(0, "unchanged", (0, 0, 0, 0))]
+    for t in tracks:
+        infos.append(rr.AnnotationInfo(t.id, f"{t.kind} {t.id}" + (f" ({t.label})" if t.label else ""),
+                                       APPEARED if t.kind == "appeared" else DISAPPEARED))
+    return infos
+
+
+def _boxes(ids: np.ndarray):
+    import rerun as rr
+
+    boxes, classes = [], []
+    for oid in (int(v) for v in np.unique(ids) if v):
+        ys, xs = np.nonzero(ids == oid)
+        boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+        classes.append(oid)
+    return rr.Boxes2D(array=np.array(boxes, np.float32).reshape(-1, 4), array_format=rr.Box2DFormat.XYXY,
+                      class_ids=classes, labels=[str(c) for c in classes])
+
+
+def _blueprint(targets: list[str], has_3d: bool):
+    import rerun.blueprint as rrb
+
+    views = [rrb.Spatial2DView(origin="query", name="query + label")]
+    views += [rrb.Spatial2DView(origin=t, name=f"matched {t} frame") for t in targets]
+    right = [rrb.TimeSeriesView(origin="metrics/per_frame", name="match confidence, label area (share), flags"),
+             rrb.TimeSeriesView(origin="metrics/inliers", name="verified inliers of the matched frames")]
+    if has_3d:
+        right.append(rrb.Spatial3DView(origin="world", name="cameras and points"))
+    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*views), rrb.Vertical(*right)), collapse_panels=True)
+
+
+def write(path: Path, matched, model, tracks, records: list[dict]) -> Path:
+    """Write the recording to ``path`` (under a temporary name, renamed when complete)."""
+    import rerun as rr
+
+    query = matched.frames["query"]
+    targets = [t for t in ("auxiliary", "reference") if t in matched.matches]
+    by_recording = {rec: [t for t in tracks if t.recording == rec] for rec in ("query", *targets)}
+    with atomic_file(Path(path)) as tmp:
+        stream = rr.RecordingStream("vscd-annotator review")
+        stream.save(str(tmp))
+        stream.send_blueprint(_blueprint(targets, bool(model is not None and model.ok)))
+        context = _context(tracks)
+        for root in ("query", *targets):
+            stream.log(root, rr.AnnotationContext(context), static=True)
+        if model is not None and model.ok:
+            _log_3d(stream, model, matched)
+        for q, rec in enumerate(records):
+            stream.set_time("frame", sequence=rec["frame"])
+            ids = rec["ids"]
+            if ids.shape[::-1] != tuple(query.size):  # logged at the working resolution, like the frames
+                import cv2
+
+                ids = cv2.resize(ids, tuple(query.size), interpolation=cv2.INTER_NEAREST)
+            stream.log("query/image", rr.Image(query.image(q)).compress(jpeg_quality=JPEG_QUALITY))
+            stream.log("query/label", rr.SegmentationImage(ids, opacity=0.5))
+            stream.log("query/boxes", _boxes(ids))
+            for oid, obj in rec["objects"].items():
+                for k, mask in enumerate(obj.get("warped", [])):
+                    warped = rr.SegmentationImage(mask.astype(np.uint8) * oid, opacity=0.3)
+                    stream.log(f"query/warped/{oid}/{k}", warped)
+            for target in targets:
+                fm = matched.matches[target][q]
+                frames = matched.frames[target]
+                stream.log(f"{target}/image", rr.Image(frames.image(fm.target)).compress(jpeg_quality=JPEG_QUALITY))
+                src = np.zeros(frames.size[::-1], np.uint8)
+                for t in by_recording[target]:
+                    if fm.target in t.masks:
+                        src[t.masks[fm.target] & (src == 0)] = t.id
+                stream.log(f"{target}/masks", rr.SegmentationImage(src, opacity=0.5))
+                stream.log(f"metrics/per_frame/{target}_match_confidence", rr.Scalars(fm.confidence))
+                stream.log(f"metrics/inliers/{target}", rr.Scalars(fm.inliers))
+            stream.log("metrics/per_frame/label_area", rr.Scalars(float((ids > 0).mean())))
+            stream.log("metrics/per_frame/flags", rr.Scalars(len(rec["flags"])))
+        stream.flush()
+        stream.disconnect()
+    return Path(path)
+
+
+def _log_3d(stream, model, matched) -> None:
+    import rerun as rr
+
+    stream.log("world/points", rr.Points3D(model.points, radii=0.005), static=True)
+    cam = model.camera
+    for rec, poses in model.poses.items():
+        for i, cam_from_world in sorted(poses.items())[::5]:  # every fifth camera: enough to see the paths
+            world_from_cam = np.linalg.inv(cam_from_world)
+            entity = f"world/cameras/{rec}/{i:06d}"
+            stream.log(entity, rr.Transform3D(translation=world_from_cam[:3, 3], mat3x3=world_from_cam[:3, :3]),
+                       static=True)
+            stream.log(entity, rr.Pinhole(focal_length=[cam.fx, cam.fy], principal_point=[cam.cx, cam.cy],
+                                          resolution=[cam.width, cam.height], image_plane_distance=0.05), static=True)
+
+
+def spawn(path: Path) -> None:
+    """Open a recording in the Rerun viewer."""
+    import subprocess
+    import sys
+
+    subprocess.Popen([sys.executable, "-m", "rerun", str(path)])

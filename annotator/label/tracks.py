@@ -1,0 +1,109 @@
+"""Object tracks and where they come from.
+
+An :class:`ObjectTrack` is one changed object's masks along the recording it was found in
+(appeared: the query; disappeared: the auxiliary or the reference recording), at the working
+resolution. A **mask source** makes tracks; the label stage only reads them, so the same union
+code runs on exact ground truth (evaluation, ``pipelines/synthetic``), on prompts propagated by
+the segmenter (``annotate pair``) and, later, on automatic proposals.
+"""
+
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from annotator.ingest import FrameSet
+from annotator.io.atomic import atomic_file
+
+
+@dataclass
+class ObjectTrack:
+    id: int
+    kind: str  # "appeared" | "disappeared"
+    recording: str  # where the masks are: "query", "auxiliary" or "reference"
+    masks: dict[int, np.ndarray] = field(default_factory=dict)  # working frame -> (H, W) bool
+    scores: dict[int, float] = field(default_factory=dict)  # working frame -> predicted IoU (1 = exact)
+    source: str = ""  # "ground truth", "prompt", ...
+    prompt_frames: list[int] = field(default_factory=list)  # working frames a person prompted
+    stops: list[str] = field(default_factory=list)  # why propagation ended, each way
+    label: str = ""
+
+    def record(self) -> dict:
+        """What labels.json says of the object."""
+        return {"kind": self.kind, "label": self.label or f"object {self.id}", "recording": self.recording,
+                "source": self.source, "frames_segmented": len(self.masks), "prompt_frames": self.prompt_frames,
+                "propagation_stopped": self.stops}
+
+    def save(self, path: Path, key: str) -> None:
+        frames = sorted(self.masks)
+        shape = next(iter(self.masks.values())).shape if frames else (0, 0)
+        with atomic_file(path) as tmp:
+            np.savez_compressed(tmp, key=np.array(key), frames=np.array(frames, np.int64),
+                                scores=np.array([self.scores[f] for f in frames], np.float32),
+                                shape=np.array(shape, np.int64),
+                                bits=np.stack([np.packbits(self.masks[f]) for f in frames]) if frames
+                                else np.zeros((0, 0), np.uint8),
+                                meta=np.array(json.dumps({"stops": self.stops, "prompt_frames": self.prompt_frames})))
+
+    @classmethod
+    def load(cls, path: Path, key: str, base: "ObjectTrack") -> "ObjectTrack | None":
+        """The cached track at ``path`` when it was made from ``key`` (else None)."""
+        try:
+            d = np.load(path)
+            if str(d["key"]) != key:
+                return None
+            shape = tuple(int(v) for v in d["shape"])
+            n = shape[0] * shape[1]
+            masks = {int(f): np.unpackbits(b)[:n].reshape(shape).astype(bool) for f, b in zip(d["frames"], d["bits"])}
+            meta = json.loads(str(d["meta"]))
+        except (OSError, ValueError, KeyError, EOFError):
+            return None
+        scores = {int(f): float(s) for f, s in zip(d["frames"], d["scores"])}
+        return cls(base.id, base.kind, base.recording, masks, scores, base.source, meta["prompt_frames"],
+                   meta["stops"], base.label)
+
+
+class MaskSource(ABC):
+    """Makes the tracks of the changed objects of one pair of recordings."""
+
+    name: str
+
+    @abstractmethod
+    def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
+        """One track per object, masks at the working frames of ``frames[track.recording]``."""
+
+
+class GroundTruthSource(MaskSource):
+    """A generated pair's exact masks: appeared objects from the query's instance maps,
+    disappeared ones from the auxiliary recording's."""
+
+    name = "ground truth"
+
+    def __init__(self, pair: Path, meta: dict, min_pixels: int = 1):
+        self.pair, self.meta, self.min_pixels = Path(pair), meta, min_pixels
+
+    def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
+        from annotator.synth.groundtruth import instance_map
+
+        out = {}
+        for o in self.meta["objects"]:
+            if o["change"]:
+                rec = "query" if o["change"] == "appeared" else "auxiliary"
+                out[o["id"]] = ObjectTrack(o["id"], o["change"], rec, source=self.name)
+        for rec in ("query", "auxiliary"):
+            if rec not in frames:
+                continue
+            for i, src in enumerate(frames[rec].source_indices):
+                ids = instance_map(self.pair, rec, src)
+                if ids.shape[::-1] != frames[rec].size:
+                    raise ValueError("ground-truth tracks need working frames at the generated resolution")
+                for oid, track in out.items():
+                    if track.recording == rec:
+                        mask = ids == oid
+                        if mask.sum() >= self.min_pixels:
+                            track.masks[i], track.scores[i] = mask, 1.0
+        return list(out.values())

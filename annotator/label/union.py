@@ -1,0 +1,174 @@
+"""Stage: warp-and-segment labels, the paper's M_app ∪ M_dis for every query frame.
+
+Appeared objects come from their query tracks. A disappeared object is taken from up to
+``sources`` matched frames of the recording it was segmented in (the query frame's verified
+neighbourhood), each mask warped into the query frame (``auto``: by parallax, homography, COLMAP
+plane or visual hull; ``homography``: 2-D only; ``colmap``: 3-D only), and the label keeps the
+pixels most warps agree on (a strict majority: both of two, two of three), so one bad warp does
+not make a bad label. Every frame and object records its sources, warp modes, a confidence and
+flags: no reliable match, warp rejected, sources disagree, cut by the border, low predicted IoU.
+
+Writes ``<out>/labels/`` (the layout ``annotate score`` reads; frames at the query's own
+resolution) and returns the per-frame records the review logs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from annotator.ingest import FrameSet
+from annotator.io.atomic import atomic_dir
+from annotator.io.labels import LabelWriter
+from annotator.label import coco
+from annotator.label.tracks import ObjectTrack
+from annotator.metrics import iou
+from annotator.warps import auto, colmap
+from annotator.warps.auto import ObjectWarp
+
+confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou": 0.5, "low_iou": 0.7}}
+WARPS = ("auto", "homography", "colmap")
+COLMAP_MODES = ("colmap-hull", "colmap-plane")
+
+
+@dataclass
+class Inputs:
+    """What the stage reads: the matching chain's result (frames, features, matches, verifiers),
+    the reconstruction (or None), the object tracks, and the query frames marked no-change."""
+
+    matched: object
+    model: colmap.Model3D | None
+    tracks: list[ObjectTrack]
+    no_change_frames: set[int] = field(default_factory=set)  # source query frame numbers
+    source: str = ""
+    extra: dict = field(default_factory=dict)  # more top-level keys for labels.json
+
+
+def touches_border(mask: np.ndarray) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+def consensus(masks: list[np.ndarray]) -> tuple[np.ndarray, float]:
+    """Pixels a strict majority of ``masks`` hold, and their mean pairwise IoU (1 for one mask)."""
+    votes = np.sum(masks, axis=0)
+    agreed = votes * 2 > len(masks)
+    pairs = [iou(a, b) for k, a in enumerate(masks) for b in masks[k + 1:]]
+    return agreed, float(np.mean(pairs)) if pairs else 1.0
+
+
+def _pick(warps: dict[str, ObjectWarp], mode: str) -> ObjectWarp:
+    if mode != "colmap":
+        return warps["auto"]
+    for name in COLMAP_MODES:
+        w = warps.get(name)
+        if w is not None and w.reliable and w.mask is not None:
+            return w
+    return ObjectWarp("colmap", None, False, "no reliable 3-D warp")
+
+
+class _Disappeared:
+    """Warps one disappeared object's masks from its recording into query frames."""
+
+    def __init__(self, conf: dict, inputs: Inputs, track: ObjectTrack):
+        self.conf, self.inputs, self.track = conf, inputs, track
+        m = inputs.matched
+        self.features, self.query_features = m.features[track.recording], m.features["query"]
+        self.size = m.frames["query"].size
+        model = inputs.model if conf["warp"] != "homography" else None
+        self.model = model
+        self.views = [(track.recording, j, self.features.keypoints(j), mask) for j, mask in sorted(track.masks.items())
+                      if model is not None and model.registered(track.recording, j)
+                      and mask.sum() >= conf["min_pixels"]]
+
+    def into(self, q: int, frame_match) -> tuple[np.ndarray | None, dict]:
+        conf, track = self.conf, self.track
+        sources = [j for j in frame_match.neighbourhood
+                   if j in track.masks and track.masks[j].sum() >= conf["min_pixels"]][:conf["sources"]]
+        if not sources:
+            return None, {}
+        warped, rows = [], []
+        for j in sources:
+            verified = self.inputs.matched.verifiers[track.recording](q, j)
+            warps = auto.object_warps(colmap.confs["default"], self.features.keypoints(j),
+                                      self.query_features.keypoints(q), verified.matches[:, ::-1], j, track.masks[j],
+                                      q, self.size, self.model, track.recording, self.views)
+            w = _pick(warps, conf["warp"])
+            rows.append({"frame": int(self.inputs.matched.frames[track.recording].source_indices[j]),
+                         "mode": w.reason.split(":")[0] if w.mode == "auto" else w.mode, "reliable": w.reliable,
+                         "reason": w.reason, "predicted_iou": round(track.scores.get(j, 1.0), 3)})
+            if w.mask is not None:
+                warped.append(w.mask)
+        flags = []
+        if not warped:
+            return None, {"sources": rows, "flags": ["warp rejected"], "confidence": 0.0}
+        mask, agreement = consensus(warped)
+        if len(warped) > 1 and agreement < conf["agree_iou"]:
+            flags.append("sources disagree")
+        score = min(track.scores.get(j, 1.0) for j in sources)
+        if score < conf["low_iou"]:
+            flags.append("low predicted IoU")
+        confidence = frame_match.confidence * (agreement if len(warped) > 1 else 0.5) * score
+        return mask, {"sources": rows, "agreement": round(agreement, 3), "confidence": round(confidence, 3),
+                      "flags": flags, "warped": warped}
+
+
+def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Path, list[dict]]:
+    """Write ``out/labels`` and return one record per query frame (with the warped masks, for review)."""
+    if conf["warp"] not in WARPS:
+        raise ValueError(f"warp must be one of {WARPS}")
+    m = inputs.matched
+    query: FrameSet = m.frames["query"]
+    disappeared = {t.id: _Disappeared(conf, inputs, t) for t in inputs.tracks if t.kind == "disappeared"}
+    objects = {t.id: t.record() for t in inputs.tracks}
+    records = []
+    with atomic_dir(Path(out) / "labels", "pair", force) as tmp:
+        writer = LabelWriter(tmp, query.source_size, objects, inputs.source, inputs.extra)
+        for q in range(len(query)):
+            frame = int(query.source_indices[q])
+            ids = np.zeros(query.size[::-1], np.uint8)
+            rec = {"frame": frame, "objects": {}, "flags": []}
+            if frame in inputs.no_change_frames:
+                rec["flags"].append("marked no change")
+            for t in inputs.tracks:
+                if t.kind != "appeared" or q not in t.masks or frame in inputs.no_change_frames:
+                    continue
+                flags = (["low predicted IoU"] if t.scores[q] < conf["low_iou"] else []) + \
+                    (["cut by the border"] if touches_border(t.masks[q]) else [])
+                ids[t.masks[q] & (ids == 0)] = t.id
+                rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
+                                        "sources": [{"frame": frame, "mode": "segmented in the query",
+                                                     "predicted_iou": round(t.scores[q], 3)}]}
+            for oid, warp in disappeared.items():
+                target = warp.track.recording
+                if frame in inputs.no_change_frames or target not in m.matches:
+                    continue
+                frame_match = m.matches[target][q]
+                if frame_match.flagged:
+                    if any(j in warp.track.masks for j in frame_match.neighbourhood):
+                        rec["objects"][oid] = {"kind": "disappeared", "confidence": 0.0, "sources": [],
+                                               "flags": ["no reliable match"]}
+                    continue
+                mask, detail = warp.into(q, frame_match)
+                if not detail:
+                    continue
+                if mask is not None:
+                    ids[mask & (ids == 0)] = oid
+                    if touches_border(mask):
+                        detail["flags"].append("cut by the border")
+                rec["objects"][oid] = {"kind": "disappeared", **detail}
+            for o in rec["objects"].values():
+                rec["flags"] += [f for f in o["flags"] if f not in rec["flags"]]
+            if ids.shape[::-1] != tuple(query.source_size):
+                ids = cv2.resize(ids, tuple(query.source_size), interpolation=cv2.INTER_NEAREST)
+            details = {"flags": rec["flags"], "details": {str(k): {kk: vv for kk, vv in v.items() if kk != "warped"}
+                                                          for k, v in rec["objects"].items()}}
+            writer.add(frame, ids, details=details)
+            rec["ids"] = ids
+            records.append(rec)
+        writer.close()
+        coco.write(tmp / "coco.json", [(r["frame"], r["ids"]) for r in records],
+                   {t.id: t.kind for t in inputs.tracks})
+    return Path(out) / "labels", records

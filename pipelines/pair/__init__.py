@@ -1,0 +1,1 @@
+"""annotate pair: the labelling job for one reference / query / auxiliary triple."""

@@ -1,0 +1,107 @@
+"""``annotate pair``: the labelling job for one triple of recordings, wired from the stages by
+conf name (hloc's shape: each stage reads the files the previous one wrote, under ``out/work``).
+
+    ingest → features → retrieval → matches (query → auxiliary, query → reference)
+           → colmap (unless --warp homography) → tracks (prompts + segmenter propagation,
+           or any mask source) → union (labels/, labels/coco.json) → review.rrd
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from annotator.geometry import PinholeCamera
+from annotator.io.recording import fingerprint, open_recording
+from annotator.label import prompts as prompts_file
+from annotator.label import propagate, review, union
+from annotator.label.tracks import MaskSource
+from annotator.matching import chain
+from annotator.warps import colmap
+
+confs = {"default": {"chain": "default", "colmap": "default", "propagate": "default", "union": "default"}}
+
+
+@dataclass
+class Inputs:
+    query: Path
+    auxiliary: Path
+    reference: Path | None = None
+    prompts: Path | None = None
+    segmenter: str = "bundled"
+    warp: str = "auto"
+    intrinsics: list[float] | None = None  # fx, fy, cx, cy at the source resolution
+    query_sampling: dict | None = None  # {"stride": N} or {"keyframes": T}: the query frames labelled
+    source: MaskSource | None = None  # instead of prompts (ground truth, proposals)
+
+
+@dataclass
+class Result:
+    summary: dict  # what the command prints (JSON-ready)
+    tracks: list  # the object tracks, for evaluation
+
+
+def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bool = False,
+         verbose: bool = False) -> Result:
+    out, work = Path(out), Path(out) / "work"
+    recordings = {"query": inputs.query, "auxiliary": inputs.auxiliary}
+    if inputs.reference is not None:
+        recordings["reference"] = inputs.reference
+    given = {name: (rec.num_frames, rec.size) for name, rec in
+             ((name, open_recording(path)) for name, path in recordings.items())}
+    prompts = prompts_file.load(inputs.prompts, given) if inputs.prompts else prompts_file.Prompts()  # before any work
+    seconds, clock = {}, time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        seconds[stage] = round(time.perf_counter() - clock, 2)
+        clock = time.perf_counter()
+
+    matched = chain.main(chain.confs[conf["chain"]], recordings, work, targets=[r for r in recordings if r != "query"],
+                         progress=progress, query_sampling=inputs.query_sampling)
+    lap("matching")
+    frames = matched.frames
+    model = None
+    if inputs.warp != "homography":
+        fq = frames["query"]
+        intrinsics = PinholeCamera(*inputs.intrinsics, *fq.source_size).scaled(*fq.size) if inputs.intrinsics else None
+        model = colmap.reconstruct(colmap.confs[conf["colmap"]], matched, work, intrinsics, verbose=verbose)
+        lap("colmap")
+    source = inputs.source or propagate.PromptSource(propagate.confs[conf["propagate"]], prompts, inputs.segmenter,
+                                                     matched.features, work / "objects", progress)
+    tracks = source.tracks(frames)
+    lap("tracks")
+    extra = {"query": str(inputs.query.resolve()), "query_fingerprint": fingerprint(inputs.query),
+             "reference": str(inputs.reference.resolve()) if inputs.reference else None,
+             "auxiliary": str(inputs.auxiliary.resolve()),
+             "prompts": str(inputs.prompts) if inputs.prompts else None, "mask_source": source.name,
+             "warp": inputs.warp, "no_change_frames": sorted(prompts.no_change_frames)}
+    labels, records = union.main(dict(union.confs[conf["union"]], warp=inputs.warp),
+                                 union.Inputs(matched, model, tracks, prompts.no_change_frames,
+                                              f"annotate pair ({source.name})", extra), out, force)
+    lap("union")
+    rrd = review.write(out / "review.rrd", matched, model, tracks, records)
+    lap("review")
+    summary = {"objects": len(tracks), "frames": len(records),
+               "frames_with_change": sum(bool(r["ids"].any()) for r in records),
+               "frames_flagged": sum(bool(r["flags"]) for r in records), "labels": str(labels),
+               "coco": str(labels / "coco.json"), "review": str(rrd),
+               "reconstruction": colmap.summary(model, frames) if model is not None else None,
+               "recomputed_objects": getattr(source, "recomputed", None),
+               "per_object": {t.id: {"kind": t.kind, "frames": len(t.masks), "stops": t.stops} for t in tracks},
+               "seconds": seconds}
+    return Result(summary, tracks)
+
+
+def table(result: dict) -> str:
+    lines = [f"{result['objects']} object(s), {result['frames']} query frames labelled, "
+             f"{result['frames_with_change']} with change, {result['frames_flagged']} flagged for review"]
+    for oid, o in result["per_object"].items():
+        stops = "; ".join(o["stops"]) or "visible to the end"
+        lines.append(f"  object {oid} ({o['kind']}): segmented in {o['frames']} frames; stopped: {stops}")
+    if result["reconstruction"] is not None:
+        lines.append("  " + colmap.summary_line(result["reconstruction"]))
+    lines += [f"labels: {result['labels']} (COCO-RLE: {result['coco']})", f"review: {result['review']}  "
+              f"(annotate review {Path(result['labels']).parent})"]
+    return "\n".join(lines)

@@ -1,0 +1,188 @@
+"""annotate pair: prompts, propagation, the warp-and-segment union, COCO-RLE and the Rerun review."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from annotator.cli import main as cli
+from annotator.errors import InputError
+from annotator.eval import labels as eval_labels
+from annotator.io.atomic import write_json
+from annotator.io.labels import LabelSet
+from annotator.io.pairs import read_meta
+from annotator.label import coco, prompts
+from annotator.label.union import consensus
+
+EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
+GIVEN = {"query": (66, (320, 240)), "auxiliary": (69, (320, 240)), "reference": (65, (320, 240))}
+
+
+def _write(tmp_path, data) -> Path:
+    path = tmp_path / "prompts.json"
+    path.write_text(json.dumps(data) if not isinstance(data, str) else data)
+    return path
+
+
+@pytest.mark.parametrize("data,message", [
+    ("{not json", "not a readable JSON"),
+    ({"objects": [{"id": 1, "kind": "moved", "prompts": [{"frame": 0, "box": [0, 0, 5, 5]}]}]}, "object 1: kind"),
+    ({"objects": [{"id": 1, "kind": "appeared", "prompts": [{"frame": 66, "box": [0, 0, 5, 5]}]}]},
+     "object 1 prompt 0: frame 66 is not a frame"),
+    ({"objects": [{"id": 2, "kind": "appeared", "prompts": [{"frame": 3, "points": [[400, 10]]}]}]},
+     r"object 2 prompt 0: point \(400, 10\) is off"),
+    ({"objects": [{"id": 2, "kind": "appeared", "prompts": [{"frame": 3, "box": [10, 10, 5, 20]}]}]}, "box"),
+    ({"objects": [{"id": 3, "kind": "appeared", "recording": "auxiliary", "prompts": [{"frame": 1,
+                                                                                       "box": [0, 0, 5, 5]}]}]},
+     "prompted in query"),
+    ({"objects": [{"id": 4, "kind": "appeared", "prompts": [{"frame": 1, "box": [0, 0, 5, 5]}]},
+                  {"id": 4, "kind": "appeared", "prompts": [{"frame": 2, "box": [0, 0, 5, 5]}]}]}, "id given twice"),
+    ({"objects": [{"id": 5, "kind": "appeared", "prompts": [{"frame": 1, "points": [[3, 3]], "labels": [0]}]}]},
+     "positive point"),
+    ({"objects": [], "no_change_frames": [70]}, "no_change_frames"),
+])
+def test_a_malformed_prompts_file_names_the_entry(tmp_path, data, message):
+    with pytest.raises(InputError, match=message):
+        prompts.load(_write(tmp_path, data), GIVEN)
+
+
+def test_prompts_round_trip(tmp_path):
+    data = {"objects": [{"id": 7, "kind": "disappeared", "recording": "reference", "label": "mug",
+                         "prompts": [{"frame": 5, "box": [1, 2, 30, 40], "points": [[10, 10], [3, 4]],
+                                      "labels": [1, 0]},
+                                     {"frame": 2, "points": [[5, 6]]}]}],
+            "remove": [9], "no_change_frames": [3]}
+    loaded = prompts.load(_write(tmp_path, data), GIVEN)
+    assert [p.frame for p in loaded.objects[0].prompts] == [2, 5]  # sorted by frame
+    again = prompts.load(_write(tmp_path, prompts.dump(loaded)), GIVEN)
+    assert again == loaded and again.remove == {9} and again.no_change_frames == {3}
+
+
+def test_consensus_keeps_what_a_majority_of_warps_agree_on():
+    a, b, c = (np.zeros((4, 6), bool) for _ in range(3))
+    a[:, :3], b[:, 1:4], c[:, 5] = True, True, True
+    two, agreement = consensus([a, b])
+    assert (two == (a & b)).all() and agreement == pytest.approx(0.5)
+    three, _ = consensus([a, b, c])
+    assert (three == (a & b)).all()  # two of three
+    one, agreement = consensus([c])
+    assert (one == c).all() and agreement == 1.0
+
+
+def test_coco_rle_round_trips_non_square_masks():
+    rng = np.random.default_rng(0)
+    mask = rng.random((7, 11)) > 0.5
+    code = coco.encode(mask)
+    assert code["size"] == [7, 11] and isinstance(code["counts"], str)
+    assert np.array_equal(coco.decode(code), mask)  # shape and orientation kept (RLE is column-major)
+
+
+def _logged_labels(rrd: Path) -> dict[int, np.ndarray]:
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path != "/query/label":
+            continue
+        batch = chunk.to_record_batch()
+        for frame, buf, fmt in zip(batch.column("frame").to_pylist(), batch.column("SegmentationImage:buffer"),
+                                   batch.column("SegmentationImage:format").to_pylist()):
+            w, h = fmt[0]["width"], fmt[0]["height"]
+            out[frame] = np.asarray(buf[0].values.to_numpy(zero_copy_only=False)).reshape(h, w)
+    return out
+
+
+def _entities(rrd: Path) -> set[str]:
+    from rerun.chunk import RrdReader
+
+    return {chunk.entity_path for chunk in RrdReader(rrd).stream()}
+
+
+def test_annotate_pair_end_to_end_on_the_example(tmp_path, capsys):
+    """Oracle prompts (one box per changed object, on its largest frame): labels close to the
+    exact ground truth, COCO-RLE equal to the instance PNGs, a review that logs exactly the
+    written labels, and a rerun after editing one object's prompt recomputes only that object."""
+    meta = read_meta(EXAMPLE)
+    oracle = eval_labels.oracle_prompts(EXAMPLE, meta)
+    prompts_path = tmp_path / "prompts.json"
+    write_json(prompts_path, prompts.dump(oracle))
+    out = tmp_path / "run"
+    args = ["-q", "pair", "--query", str(EXAMPLE / "query.mp4"), "--aux", str(EXAMPLE / "auxiliary.mp4"),
+            "--ref", str(EXAMPLE / "reference.mp4"), "--prompts", str(prompts_path), "--out", str(out),
+            "--warp", "homography"]
+    assert cli(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["objects"] == len(oracle.objects) and summary["frames"] == 66
+    assert sorted(summary["recomputed_objects"]) == sorted(o.id for o in oracle.objects)
+    labels = LabelSet.open(out / "labels")
+    index = json.loads((out / "labels" / "labels.json").read_text())
+    assert index["mask_source"] == "prompt" and all(o["source"] == "prompt" for o in index["objects"].values())
+    result = eval_labels.score_pair(EXAMPLE, out / "labels", [])
+    assert result["f1"] >= 0.9 and result["object_recall"] == 1.0
+
+    coco_json = json.loads((out / "labels" / "coco.json").read_text())
+    assert {c["name"] for c in coco_json["categories"]} == {"appeared", "disappeared"}
+    for ann in coco_json["annotations"]:
+        mask = coco.decode(ann["segmentation"])
+        assert np.array_equal(mask, labels.instances(ann["image_id"]) == ann["object_id"])
+        kind = labels.objects[ann["object_id"]]["kind"]
+        assert coco.CATEGORY[kind] == ann["category_id"]
+
+    logged = _logged_labels(out / "review.rrd")
+    assert sorted(logged) == labels.frames
+    for f in labels.frames:
+        assert np.array_equal(logged[f], labels.instances(f))
+    entities = _entities(out / "review.rrd")
+    for entity in ("/query/image", "/query/boxes", "/auxiliary/image", "/auxiliary/masks", "/reference/image",
+                   "/metrics/per_frame/auxiliary_match_confidence", "/metrics/per_frame/flags",
+                   "/metrics/per_frame/label_area", "/metrics/inliers/auxiliary"):
+        assert entity in entities
+    assert any(e.startswith("/query/warped/") for e in entities)
+
+    edited = prompts.dump(oracle)
+    changed = edited["objects"][0]
+    box = changed["prompts"][0]["box"]
+    changed["prompts"][0]["box"] = [box[0], box[1], box[2] - 1, box[3]]
+    write_json(prompts_path, edited)
+    assert cli(args) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert again["recomputed_objects"] == [changed["id"]]
+
+
+def test_bad_prompts_stop_annotate_pair_before_the_labels(tmp_path, capsys):
+    bad = _write(tmp_path, {"objects": [{"id": 1, "kind": "appeared", "prompts": [{"frame": 500,
+                                                                                   "box": [0, 0, 4, 4]}]}]})
+    out = tmp_path / "run"
+    assert cli(["-q", "pair", "--query", str(EXAMPLE / "query.mp4"), "--aux", str(EXAMPLE / "auxiliary.mp4"),
+                "--prompts", str(bad), "--out", str(out), "--warp", "homography"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "object 1 prompt 0: frame 500" in err
+    assert not out.exists()  # refused before any work
+
+
+def test_labels_export_to_the_papers_layout(tmp_path):
+    from annotator.synth import export
+
+    labels_dir = tmp_path / "run" / "labels"
+    labels_dir.mkdir(parents=True)
+    gt = LabelSet.open(EXAMPLE / "gt")
+    index = json.loads((EXAMPLE / "gt" / "labels.json").read_text())
+    index.update(reference=str(EXAMPLE / "reference.mp4"), query=str(EXAMPLE / "query.mp4"))
+    (labels_dir / "labels.json").write_text(json.dumps(index))
+    for sub in ("masks", "instances"):
+        (labels_dir / sub).symlink_to(EXAMPLE / "gt" / sub)
+    (space,) = export.main([export.labelled_space(labels_dir)], tmp_path / "root", progress=False)
+    assert space == tmp_path / "root" / "test" / "run"
+    assert len(list((space / "scene0_frames").glob("*.jpg"))) == 65
+    assert len(list((space / "scene1_frames").glob("*.jpg"))) == 66
+    import cv2
+
+    for f in gt.frames[::10]:
+        name = f"change_mask_scene0_to_scene1_{f:04d}.png"
+        mask = cv2.imread(str(space / "change_mask_scene0_to_scene1_frames" / name), cv2.IMREAD_GRAYSCALE)
+        assert np.array_equal(mask > 0, gt.mask(f))
+    del index["reference"]
+    (labels_dir / "labels.json").write_text(json.dumps(index))
+    with pytest.raises(InputError, match="no reference recording"):
+        export.labelled_space(labels_dir)
