@@ -186,3 +186,18 @@ def test_labels_export_to_the_papers_layout(tmp_path):
     (labels_dir / "labels.json").write_text(json.dumps(index))
     with pytest.raises(InputError, match="no reference recording"):
         export.labelled_space(labels_dir)
+
+
+def test_the_appearance_guard_tells_another_object():
+    import cv2
+
+    from annotator.label.propagate import appearance
+
+    rng = np.random.default_rng(1)
+    red = np.zeros((40, 40, 3), np.uint8)
+    red[..., 0] = 200 + rng.integers(0, 30, (40, 40))
+    blue = red[..., ::-1].copy()
+    mask = np.ones((40, 40), bool)
+    same = cv2.compareHist(appearance(red, mask), appearance(red[::-1], mask), cv2.HISTCMP_BHATTACHARYYA)
+    other = cv2.compareHist(appearance(red, mask), appearance(blue, mask), cv2.HISTCMP_BHATTACHARYYA)
+    assert same < 0.2 and other > 0.65  # the default stop is 0.65

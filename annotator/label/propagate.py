@@ -26,7 +26,10 @@ from annotator.matching.features import FeatureSet
 from annotator.segment.predictor import Predictor
 
 confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
-                     "max_area_change": 4.0, "min_box_px": 4, "match": match.confs["mnn-ratio"]}}
+                     "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
+                     "match": match.confs["mnn-ratio"]}}
+# max_appearance_change: Bhattacharyya distance of the hue-saturation histograms of the object's mask in two
+# neighbouring frames; above it the moved box holds something else (a wide pan, a lost track)
 
 
 def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
@@ -82,6 +85,13 @@ def _visible(box, size, conf) -> tuple[tuple | None, str]:
     return (cx0, cy0, cx1, cy1), ""
 
 
+def appearance(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The hue-saturation histogram of the masked pixels (normalised), to tell the object from others."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
+    hist = cv2.calcHist([hsv], [0, 1], mask.astype(np.uint8), [16, 16], [0, 180, 0, 256])
+    return cv2.normalize(hist, hist, 1, 0, cv2.NORM_L1)
+
+
 def _scaled(p: FramePrompt, sx: float, sy: float) -> FramePrompt:
     box = None if p.box is None else (p.box[0] * sx, p.box[1] * sy, p.box[2] * sx, p.box[3] * sy)
     return FramePrompt(p.frame, box, tuple((x * sx, y * sy) for x, y in p.points), p.labels)
@@ -118,10 +128,18 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
                                 label=o.label) for o in objects}
     motion = _Motion(conf, features)
     embedded = {"frame": None}
+    images: dict[int, np.ndarray] = {}
+
+    def image(f: int) -> np.ndarray:
+        if f not in images:
+            if len(images) > 4:
+                images.pop(next(iter(images)))
+            images[f] = np.ascontiguousarray(frames.image(f))
+        return images[f]
 
     def embed(f: int):
         if embedded["frame"] != f:
-            predictor.set_image(np.ascontiguousarray(frames.image(f)))
+            predictor.set_image(image(f))
             embedded["frame"] = f
 
     def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
@@ -138,6 +156,10 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         why = ("the predicted IoU collapsed" if score < conf["min_iou"] else "the mask vanished" if not mask.any()
                else "the mask jumped in size" if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1)
                <= conf["max_area_change"] else "")
+        if not why:
+            change = cv2.compareHist(appearance(image(prev), track.masks[prev]), appearance(image(f), mask),
+                                     cv2.HISTCMP_BHATTACHARYYA)
+            why = "its appearance changed (another object?)" if change > conf["max_appearance_change"] else ""
         if why:
             track.stops.append(f"frame {frames.source_indices[f]}: {why} (predicted IoU {score:.2f})")
             return None

@@ -29,7 +29,10 @@ from annotator.metrics import iou
 from annotator.warps import auto, colmap
 from annotator.warps.auto import ObjectWarp
 
-confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou": 0.5, "low_iou": 0.7}}
+confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou": 0.5, "low_iou": 0.7,
+                     "weak_matches": True}}
+# weak_matches: a query frame whose match is flagged (too few verified inliers for the whole frame) still
+# gets the object's warps, each with its own reliability checks, and the flag "weak match"
 WARPS = ("auto", "homography", "colmap")
 COLMAP_MODES = ("colmap-hull", "colmap-plane")
 
@@ -146,7 +149,7 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
                 if frame in inputs.no_change_frames or target not in m.matches:
                     continue
                 frame_match = m.matches[target][q]
-                if frame_match.flagged:
+                if frame_match.flagged and not conf["weak_matches"]:
                     if any(j in warp.track.masks for j in frame_match.neighbourhood):
                         rec["objects"][oid] = {"kind": "disappeared", "confidence": 0.0, "sources": [],
                                                "flags": ["no reliable match"]}
@@ -154,6 +157,8 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
                 mask, detail = warp.into(q, frame_match)
                 if not detail:
                     continue
+                if frame_match.flagged:
+                    detail["flags"].insert(0, "weak match")
                 if mask is not None:
                     ids[mask & (ids == 0)] = oid
                     if touches_border(mask):

@@ -79,5 +79,5 @@ def choose(cands: dict[str, ObjectWarp], angle: float | None) -> ObjectWarp:
         c = cands.get(mode)
         if c is not None and c.reliable and c.mask is not None:
             return ObjectWarp("auto", c.mask, True, f"{mode}: {why}; {c.reason}")
-    return ObjectWarp("auto", None, False, "no reliable warp: " + "; ".join(f"{k}: {v.reason}" for k,
-                                                                            v in cands.items()))
+    reasons = "; ".join(f"{k}: {v.reason}" for k, v in cands.items())
+    return ObjectWarp("auto", None, False, "no reliable warp: " + reasons)
