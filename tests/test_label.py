@@ -134,7 +134,8 @@ def test_annotate_pair_end_to_end_on_the_example(tmp_path, capsys):
     for f in labels.frames:
         assert np.array_equal(logged[f], labels.instances(f))
     entities = _entities(out / "review.rrd")
-    for entity in ("/query/image", "/query/boxes", "/auxiliary/image", "/auxiliary/masks", "/reference/image",
+    assert "/reference/image" not in entities  # no object prompted in the reference: it is not matched
+    for entity in ("/query/image", "/query/boxes", "/auxiliary/image", "/auxiliary/masks",
                    "/metrics/per_frame/auxiliary_match_confidence", "/metrics/per_frame/flags",
                    "/metrics/per_frame/label_area", "/metrics/inliers/auxiliary"):
         assert entity in entities

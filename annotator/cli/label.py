@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import tempfile
 from pathlib import Path
 
 from annotator.cli import options as opt
@@ -41,15 +40,9 @@ def cmd_review(args) -> None:
 
 def cmd_eval_labels(args) -> None:
     from annotator.eval import labels
-    from annotator.io.pairs import find_pairs
-    from annotator.synth import generate
 
-    if args.work:
-        opt.check_output(args.work, [args.data])
-    with tempfile.TemporaryDirectory() as tmp:
-        work = args.work or Path(tmp)
-        pairs = find_pairs(args.data) if args.data else generate.main(
-            generate.make_conf(args.preset), work / "pairs", pairs=args.pairs, seed=args.seed, progress=not args.quiet)
+    with opt.work_folder(args.work, [args.data]) as work:
+        pairs = opt.held_out_pairs(args, work)
         result = labels.main(pairs, work / "runs", args.mode, args.warp, args.segmenter, progress=not args.quiet)
     if not args.json:
         print(labels.table(result))
@@ -59,10 +52,8 @@ def cmd_eval_labels(args) -> None:
 def cmd_bench_pair(args) -> None:
     from annotator.bench import pair
 
-    if args.work:
-        opt.check_output(args.work)
-    with tempfile.TemporaryDirectory() as tmp:
-        rows = [pair.main(n, args.size, args.changes, args.seed, args.warp, args.work or Path(tmp), not args.quiet)
+    with opt.work_folder(args.work) as work:
+        rows = [pair.main(n, args.size, args.changes, args.seed, args.warp, work, not args.quiet)
                 for n in args.lengths]
     for row in rows:
         print(pair.table(row))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import tempfile
 from pathlib import Path
 
 from annotator.cli import options as opt
@@ -35,15 +34,9 @@ def cmd_match(args) -> None:
 
 def cmd_eval_matching(args) -> None:
     from annotator.eval import matching as evaluate
-    from annotator.io.pairs import find_pairs
-    from annotator.synth import generate
 
-    if args.work:
-        opt.check_output(args.work, [args.data])
-    with tempfile.TemporaryDirectory() as tmp:
-        work = args.work or Path(tmp)
-        pairs = find_pairs(args.data) if args.data else generate.main(
-            generate.make_conf(args.preset), work / "pairs", pairs=args.pairs, seed=args.seed, progress=not args.quiet)
+    with opt.work_folder(args.work, [args.data]) as work:
+        pairs = opt.held_out_pairs(args, work)
         result = evaluate.main(pairs, work / "matching", progress=not args.quiet)
     result.update(preset=None if args.data else args.preset, seed=None if args.data else args.seed)
     if not args.json:
@@ -54,10 +47,8 @@ def cmd_eval_matching(args) -> None:
 def cmd_bench_matching(args) -> None:
     from annotator.bench import matching as benchmark
 
-    if args.work:
-        opt.check_output(args.work)
-    with tempfile.TemporaryDirectory() as tmp:
-        rows = benchmark.main(args.lengths, args.size, args.seed, args.work or Path(tmp), progress=not args.quiet)
+    with opt.work_folder(args.work) as work:
+        rows = benchmark.main(args.lengths, args.size, args.seed, work, progress=not args.quiet)
     print(benchmark.table(rows))
     print(json.dumps({"matching_benchmark": rows}))
 

@@ -86,10 +86,8 @@ def cmd_train_model(args) -> None:
 def cmd_eval_model(args) -> None:
     from vscd_model import evaluate
 
-    if args.work:
-        opt.check_output(args.work)
-    with tempfile.TemporaryDirectory() as tmp:
-        result = evaluate.main(args.model, args.preset, args.seed, args.pairs, args.work or Path(tmp), args.cache,
+    with opt.work_folder(args.work) as work:
+        result = evaluate.main(args.model, args.preset, args.seed, args.pairs, work, args.cache,
                                args.keyframes, progress=not args.quiet)
     if not args.json:
         print(evaluate.table(result))
@@ -102,8 +100,8 @@ def cmd_bench_model(args) -> None:
     from vscd_model.build import require_model_folder
 
     require_model_folder(args.model)  # a wrong --model is reported before generating
-    with tempfile.TemporaryDirectory() as tmp:
-        (pair,) = generate.main(generate.make_conf(args.preset), args.work or Path(tmp), pairs=1, seed=args.seed,
+    with opt.work_folder(args.work) as work:
+        (pair,) = generate.main(generate.make_conf(args.preset), work, pairs=1, seed=args.seed,
                                 progress=not args.quiet)
         res = benchmark.main(args.model, pair / "reference.mp4", pair / "query.mp4", args.keyframes, args.repeats,
                              args.threads)

@@ -6,9 +6,11 @@ Also the output check every writing command runs first (:func:`check_output`).""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import re
+import tempfile
 from pathlib import Path
 
 from annotator.errors import InputError
@@ -143,6 +145,29 @@ def add_held_out_pairs(p: argparse.ArgumentParser, pairs: int) -> None:
     add_pairs(p, pairs)
     add_seed(p, help="generator seed of the evaluated pairs (never a training or validation seed)")
     add_preset(p)
+
+
+@contextlib.contextmanager
+def work_folder(work: Path | None, inputs: list[Path | None] = ()):
+    """``--work`` when given (checked like an output folder; reruns reuse what is there), else a
+    temporary folder removed afterwards."""
+    if work is not None:
+        check_output(work, list(inputs))
+        yield Path(work)
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        yield Path(tmp)
+
+
+def held_out_pairs(args, work: Path) -> list[Path]:
+    """The pairs an evaluation runs on: those of --data, or --pairs generated with --seed / --preset under ``work``."""
+    from annotator.io.pairs import find_pairs
+    from annotator.synth import generate
+
+    if getattr(args, "data", None):
+        return find_pairs(args.data)
+    return generate.main(generate.make_conf(args.preset), work / "pairs", pairs=args.pairs, seed=args.seed,
+                         progress=not args.quiet)
 
 
 def add_keyframes(p: argparse.ArgumentParser, help: str = "keyframes per video, linspace(0, L-1, T).round()") -> None:

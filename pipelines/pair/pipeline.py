@@ -1,7 +1,7 @@
 """``annotate pair``: the labelling job for one triple of recordings, wired from the stages by
 conf name (hloc's shape: each stage reads the files the previous one wrote, under ``out/work``).
 
-    ingest → features → retrieval → matches (query → auxiliary, query → reference)
+    ingest → features → retrieval → matches (query → auxiliary; query → reference where an object is prompted there)
            → colmap (unless --warp homography) → tracks (prompts + segmenter propagation,
            or any mask source) → union (labels/, labels/coco.json) → review.rrd
 """
@@ -51,6 +51,8 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
     given = {name: (rec.num_frames, rec.size) for name, rec in
              ((name, open_recording(path)) for name, path in recordings.items())}
     prompts = prompts_file.load(inputs.prompts, given) if inputs.prompts else prompts_file.Prompts()  # before any work
+    if not any(o.recording == "reference" for o in prompts.objects):  # matched only when an object is found there
+        recordings.pop("reference", None)
     seconds, clock = {}, time.perf_counter()
 
     def lap(stage: str) -> None:
