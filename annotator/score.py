@@ -81,9 +81,8 @@ def score_frame(label: np.ndarray, pred: np.ndarray, frame: int, resolution: int
 
 def _labels_query(labels_dir: Path, labels: LabelSet) -> str | None:
     """The fingerprint of the query recording the labels belong to, where it is known."""
-    index = json.loads((labels_dir / "labels.json").read_text())
-    if index.get("query_fingerprint"):
-        return index["query_fingerprint"]
+    if labels.index.get("query_fingerprint"):
+        return labels.index["query_fingerprint"]
     meta_path = labels_dir.parent / "meta.json"
     if labels_dir.name == "gt" and meta_path.is_file():
         query = labels_dir.parent / read_meta(labels_dir.parent)["recordings"]["query"]["path"]
@@ -206,8 +205,8 @@ def main(labels_root: Path, pred_root: Path, resolution: int | None = PAPER_RESO
                          f"score at {PAPER_RESOLUTION} (the paper's) or natively")
     if not 0 <= flag_threshold < 1:
         raise InputError(f"flag threshold {flag_threshold}: a share of the frame, 0 <= t < 1")
-    rows = [score_pair(lab, pred, resolution, flag_threshold) for lab, pred in _pairs(Path(labels_root),
-                                                                                      Path(pred_root))]
+    pairs = _pairs(Path(labels_root), Path(pred_root))
+    rows = [score_pair(lab, pred, resolution, flag_threshold) for lab, pred in pairs]
     strata = {}
     for key, bins in (("video_length", LENGTH_BINS), ("changes", CHANGE_BINS)):
         for lo, hi, name in bins:
@@ -242,8 +241,7 @@ def table(result: dict) -> str:
     for r in result["pairs"]:
         if r["frames"] < r["labelled_frames"]:
             lines.append(f"  {Path(r['pred']).name}: scored the {r['frames']} of {r['labelled_frames']} labelled "
-                         f"frames "
-                         f"that have predictions (frames {_ranges(r['scored_frames'])})")
+                         f"frames that have predictions (frames {_ranges(r['scored_frames'])})")
     o = result["overall"]
     lines.append(f"{'overall (mean over pairs)':40s} {o['pairs']:6d}  {fmt(o['f1'])} {fmt(o['iou'])} "
                  f"{fmt(o['precision'])} {fmt(o['recall'])} {fmt(o['false_alarm_rate'])} {fmt(o['flag_hit_rate'])}")

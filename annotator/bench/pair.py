@@ -19,10 +19,7 @@ def _run(args: dict) -> dict:
     from pipelines.pair import pipeline
 
     pair = Path(args["pair"])
-    camera = json.loads((pair / "meta.json").read_text())["camera"]
-    inputs = pipeline.Inputs(pair / "query.mp4", pair / "auxiliary.mp4", pair / "reference.mp4",
-                             pair / "prompts.json", warp=args["warp"],
-                             intrinsics=[camera[k] for k in ("fx", "fy", "cx", "cy")])
+    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=pair / "prompts.json", warp=args["warp"])
     t0 = time.perf_counter()
     result = pipeline.main(pipeline.confs["default"], inputs, Path(args["out"]), progress=False)
     return {"seconds": result.summary["seconds"], "total_s": round(time.perf_counter() - t0, 2),

@@ -6,8 +6,7 @@ changed object on the single frame where it is largest (appeared: a query frame;
 auxiliary frame). Nothing else of the ground truth reaches the run. Figures: the paper's
 frame-wise F1, split into appeared / disappeared; object-level recall (an object is found when
 its label overlaps its exact mask with IoU >= 0.5 over the frames where it is visible);
-propagation IoU (the tracks against the exact masks of their recording); and the warp IoU of the
-disappeared objects after the consensus."""
+and propagation IoU (the tracks against the exact masks of their recording)."""
 
 from __future__ import annotations
 
@@ -44,43 +43,30 @@ def oracle_prompts(pair: Path, meta: dict) -> Prompts:
     return Prompts(objects)
 
 
-def _kind_scores(labels: LabelSet, gt: LabelSet, kinds: dict[int, str], kind: str) -> float:
-    """Frame-wise F1 over the objects of one kind (labels and truth both restricted to it)."""
-    ids = [k for k, v in kinds.items() if v == kind]
-    f1 = []
-    for f in gt.frames:
-        truth = np.isin(gt.instances(f), ids)
-        pred = np.isin(labels.instances(f), ids) if f in labels.frames else np.zeros_like(truth)
-        f1.append(score.score_frame(truth, pred, f, score.PAPER_RESOLUTION).f1)
-    return float(np.mean(f1))
-
-
 def score_pair(pair: Path, labels_dir: Path, tracks) -> dict:
-    """The figures of one labelled generated pair."""
+    """The figures of one labelled generated pair (each frame's instance maps read once)."""
     meta = read_meta(pair)
     kinds = {o["id"]: o["change"] for o in meta["objects"] if o["change"]}
     gt, labels = LabelSet.open(pair / "gt"), LabelSet.open(labels_dir)
     overall = score.main(pair, labels_dir)["overall"]
-    found, objects = {}, {}
-    for oid, kind in kinds.items():
-        inter = union = 0
-        for f in gt.frames:
-            truth = gt.instances(f) == oid
-            pred = labels.instances(f) == oid if f in labels.frames else np.zeros_like(truth)
-            inter += int((truth & pred).sum())
-            union += int((truth | pred).sum())
-        objects[oid] = inter / union if union else None
-        if objects[oid] is not None:
-            found[oid] = objects[oid] >= FOUND_IOU
-    propagation = []
-    for t in tracks:
-        truth_rec = t.recording
-        for f, mask in t.masks.items():
-            propagation.append(iou(mask, instance_map(pair, truth_rec, f) == t.id))
+    ids = {kind: [k for k, v in kinds.items() if v == kind] for kind in ("appeared", "disappeared")}
+    f1 = {kind: [] for kind in ids}
+    inter, union = dict.fromkeys(kinds, 0), dict.fromkeys(kinds, 0)
+    for f in gt.frames:
+        truth = gt.instances(f)
+        pred = labels.instances(f) if f in labels.frames else np.zeros_like(truth)
+        for kind, members in ids.items():  # frame-wise F1 with labels and truth restricted to one kind
+            f1[kind].append(score.score_frame(np.isin(truth, members), np.isin(pred, members), f,
+                                              score.PAPER_RESOLUTION).f1)
+        for oid in kinds:
+            inter[oid] += int(((truth == oid) & (pred == oid)).sum())
+            union[oid] += int(((truth == oid) | (pred == oid)).sum())
+    objects = {oid: inter[oid] / union[oid] if union[oid] else None for oid in kinds}
+    found = [v >= FOUND_IOU for v in objects.values() if v is not None]
+    propagation = [iou(mask, instance_map(pair, t.recording, f) == t.id) for t in tracks for f, mask in t.masks.items()]
     return {"pair": pair.name, "f1": overall["f1"], "iou": overall["iou"],
-            "f1_appeared": _kind_scores(labels, gt, kinds, "appeared"),
-            "f1_disappeared": _kind_scores(labels, gt, kinds, "disappeared"),
-            "object_recall": float(np.mean(list(found.values()))) if found else None,
+            "f1_appeared": float(np.mean(f1["appeared"])), "f1_disappeared": float(np.mean(f1["disappeared"])),
+            "object_recall": float(np.mean(found)) if found else None,
             "objects": len(kinds), "object_iou": {str(k): v for k, v in objects.items()},
             "propagation_iou": float(np.mean(propagation)) if propagation else None}
 
@@ -96,20 +82,13 @@ def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "
         prompts_path = out / "prompts.json"
         if mode == "oracle":
             write_json(prompts_path, dump(oracle_prompts(pair, meta)))
-        recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
-        inputs = pipeline.Inputs(recs["query"], recs["auxiliary"], recs["reference"], prompts_path, segmenter, warp,
-                                 intrinsics=_intrinsics(meta))
+        inputs = pipeline.Inputs.for_generated_pair(pair, prompts=prompts_path, segmenter=segmenter, warp=warp)
         result = pipeline.main(pipeline.confs["default"], inputs, out, progress=False)
         rows.append(score_pair(pair, out / "labels", result.tracks))
         rows[-1]["frames_flagged"] = result.summary["frames_flagged"]
     keys = ("f1", "f1_appeared", "f1_disappeared", "object_recall", "propagation_iou")
     overall = {k: float(np.mean([r[k] for r in rows if r[k] is not None])) for k in keys}
     return {"mode": mode, "warp": warp, "pairs": rows, "overall": overall}
-
-
-def _intrinsics(meta: dict) -> list[float]:
-    c = meta["camera"]
-    return [c["fx"], c["fy"], c["cx"], c["cy"]]
 
 
 def table(result: dict) -> str:

@@ -43,12 +43,11 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
     model = colmap.reconstruct(colmap.confs["default"], matched, work, PinholeCamera.from_dict(meta["camera"]))
     out = {"match": {}, "warp": {}, "colmap": {"ok": model.ok, "reason": model.reason,
                                              "registered": {r: len(model.poses.get(r, {})) for r in recs}}}
+    inst = {r: [instance_map(pair, r, j) for j in range(len(matched.frames[r]))] for r in ("auxiliary", "reference")}
     for target, matches in matched.matches.items():
         nbh = groundtruth.neighbourhoods(groundtruth.overlap_matrix(pair, "query", target))
         out["match"][target] = {"correct": [frame_match.target in n for frame_match, n in zip(matches, nbh)],
                                 "flagged": [frame_match.flagged for frame_match in matches]}
-        inst = {r: [instance_map(pair, r, j) for j in range(len(matched.frames[r]))]
-                for r in ("auxiliary", "reference")}
         inst_t = inst[target]
         kps_t = matched.features[target]
         ious = {mode: {"planar": [], "non_planar": []} for mode in MODES}

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from annotator.errors import InputError
+from annotator.errors import CACHE_ERRORS, InputError
 
 MANIFEST = ".annotate-manifest.json"
 _TOOL = "vscd-annotator"
@@ -42,7 +42,7 @@ def foreign_files(folder: Path, kind: str) -> list[str]:
     try:
         manifest = json.loads((folder / MANIFEST).read_text())
         ours = set(manifest["files"]) if manifest.get("written_by") == _TOOL and manifest.get("kind") == kind else set()
-    except (OSError, ValueError, KeyError, TypeError):
+    except CACHE_ERRORS:
         ours = set()
     return sorted(_files(folder) - ours)
 

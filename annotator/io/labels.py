@@ -89,6 +89,7 @@ class LabelSet:
     objects: dict[int, dict]
     frames: list[int]
     source: str
+    index: dict  # the whole labels.json (provenance, the recordings annotate pair labelled, ...)
 
     @classmethod
     def open(cls, root: Path) -> "LabelSet":
@@ -100,7 +101,7 @@ class LabelSet:
         try:
             meta = json.loads(index.read_text())
             return cls(root, tuple(meta["size"]), {int(k): v for k, v in meta["objects"].items()},
-                       [int(f["frame"]) for f in meta["frames"]], meta.get("source", ""))
+                       [int(f["frame"]) for f in meta["frames"]], meta.get("source", ""), meta)
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"{index}: malformed labels.json ({e}); regenerate the labels") from None
 

@@ -221,9 +221,8 @@ class PromptSource(MaskSource):
     def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
         objects = [o for o in self.prompts.objects if o.id not in self.prompts.remove]
         seg_key = self._segmenter_key()
-        keys = {o.id: json.dumps([o.key(), seg_key, frames[o.recording].root.name,
-                                  json.loads((frames[o.recording].root / "index.json").read_text())["key"],
-                                  self.conf], sort_keys=True, default=str) for o in objects}
+        keys = {o.id: json.dumps([o.key(), seg_key, frames[o.recording].root.name, self.features[o.recording].key,
+                                  self.conf], sort_keys=True, default=str) for o in objects}  # features: their frames
         done, todo = {}, []
         for o in objects:
             base = ObjectTrack(o.id, o.kind, o.recording, source=self.name, label=o.label)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from annotator.io.atomic import atomic_file
@@ -79,8 +80,6 @@ def write(path: Path, matched, model, tracks, records: list[dict]) -> Path:
             stream.set_time("frame", sequence=rec["frame"])
             ids = rec["ids"]
             if ids.shape[::-1] != tuple(query.size):  # logged at the working resolution, like the frames
-                import cv2
-
                 ids = cv2.resize(ids, tuple(query.size), interpolation=cv2.INTER_NEAREST)
             stream.log("query/image", rr.Image(query.image(q)).compress(jpeg_quality=JPEG_QUALITY))
             stream.log("query/label", rr.SegmentationImage(ids, opacity=0.5))

@@ -12,7 +12,6 @@ its mask file pattern must read ``.png``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,7 +47,7 @@ def generated_spaces(data_dir: Path) -> list[Space]:
 def labelled_space(labels_dir: Path) -> Space:
     """The labels ``annotate pair`` wrote (their labels.json names the recordings)."""
     labels = LabelSet.open(labels_dir)
-    index = json.loads((Path(labels_dir) / "labels.json").read_text())
+    index = labels.index
     if not index.get("reference") or not index.get("query"):
         raise InputError(f"{labels_dir}: these labels name no reference recording; the paper's layout needs one "
                          "(run annotate pair with --ref)")

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from annotator.geometry import PinholeCamera
 from annotator.errors import CACHE_ERRORS, InputError
-from annotator.io.atomic import atomic_dir, check_replaceable, write_image, write_json
+from annotator.io.atomic import atomic_dir, write_image, write_json
 from annotator.io.labels import LabelWriter
 from annotator.synth import nuisance, trajectory
 from annotator.synth.layout import Room, make_room, populate
@@ -231,7 +231,6 @@ def main(conf: dict, out_dir: Path, pairs: int = 1, seed: int = 0, progress: boo
         if finals[i].exists() and not force:
             raise InputError(f"{finals[i]}: holds a pair made with other settings or files 'annotate synth' did not "
                              "write; give another --out, or add --force to replace it")
-        check_replaceable(finals[i], "synth", force)
     for index in todo:
         final = finals[index]
         t0 = time.perf_counter()

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from annotator.geometry import PinholeCamera
+from annotator.io.pairs import read_meta
 from annotator.io.recording import fingerprint, open_recording
 from annotator.label import prompts as prompts_file
 from annotator.label import propagate, review, union
@@ -34,6 +35,15 @@ class Inputs:
     intrinsics: list[float] | None = None  # fx, fy, cx, cy at the source resolution
     query_sampling: dict | None = None  # {"stride": N} or {"keyframes": T}: the query frames labelled
     source: MaskSource | None = None  # instead of prompts (ground truth, proposals)
+
+    @classmethod
+    def for_generated_pair(cls, pair: Path, **kwargs) -> "Inputs":
+        """A generated pair's three recordings and its exact camera (the intrinsics a user would give)."""
+        meta = read_meta(pair)
+        recs = {r: Path(pair) / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
+        camera = meta["camera"]
+        return cls(recs["query"], recs["auxiliary"], recs["reference"],
+                   intrinsics=[camera[k] for k in ("fx", "fy", "cx", "cy")], **kwargs)
 
 
 @dataclass

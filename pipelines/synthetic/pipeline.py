@@ -23,11 +23,7 @@ from pipelines.pair import pipeline as pair_job
 
 
 def main(pair: Path, out: Path) -> dict:
-    meta = read_meta(pair)
-    recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary")}
-    camera = meta["camera"]
-    inputs = pair_job.Inputs(recs["query"], recs["auxiliary"], intrinsics=[camera[k] for k in ("fx", "fy", "cx", "cy")],
-                             source=GroundTruthSource(pair, meta))
+    inputs = pair_job.Inputs.for_generated_pair(pair, source=GroundTruthSource(pair, read_meta(pair)))
     result = pair_job.main(pair_job.confs["default"], inputs, out, progress=False)
     overall = score.main(pair, out / "labels")["overall"]
     return {"f1": overall["f1"], "iou": overall["iou"], "frames_flagged": result.summary["frames_flagged"]}
