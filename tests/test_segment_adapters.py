@@ -79,9 +79,9 @@ def test_sam1_click_is_scaled_and_padded(models):
     sx, sy = 1024 / W, int(H * 1024 / W + 0.5) / H  # segment-anything: new/old size per axis
     np.testing.assert_allclose(feeds["point_coords"], [[[150 * sx, 50 * sy], [0, 0]]], rtol=1e-6)
     np.testing.assert_array_equal(feeds["point_labels"], [[1, -1]])  # the padding point
-    np.testing.assert_array_equal(feeds["orig_im_size"], [H, W])
+    assert p.model.cut and "orig_im_size" not in feeds  # the graph is cut before its upsampling
     assert feeds["has_mask_input"][0] == 0
-    # masks come back at the original size, where the click was
+    # masks come back at the original size (upsampled by the adapter as the export would), where the click was
     assert pred.masks.shape == (3, H, W)
     cx, cy = _centroid(pred.masks[0])
     assert abs(cx - 150) < 1 and abs(cy - 50) < 1

@@ -52,3 +52,31 @@ def test_corrective_click_targets_the_largest_error():
     pred[0:8, 0:50] = True  # a false band on top
     assert data.corrective_click(pred, gt)[1] == 0
     assert data.corrective_click(gt, gt) is None
+
+
+def test_the_cut_decoder_gives_the_masks_of_the_whole_graph():
+    """The adapter runs the decoder without the export's in-graph upsampling and upsamples the chosen
+    logits itself: the masks must be those the whole graph returns."""
+    from pathlib import Path
+
+    import onnxruntime as ort
+
+    from annotator.io.recording import open_recording
+
+    p = Predictor("bundled")
+    assert p.model.cut
+    example = Path(__file__).parent.parent / "examples" / "pair_0000" / "query.mp4"
+    (_, image), = open_recording(example).frames([20])
+    p.set_image(np.ascontiguousarray(image))
+    whole = ort.InferenceSession(str(BUNDLED_DIR / "decoder.onnx"), providers=["CPUExecutionProvider"])
+    for box, multimask in (([40, 30, 200, 180], False), ([10, 100, 120, 230], True)):
+        pred = p.predict(box=np.array(box, np.float32), multimask_output=multimask)
+        coords = p.model.transform.apply_coords(np.array(box, np.float32).reshape(2, 2), image.shape[:2])
+        masks, iou, _ = whole.run(None, {
+            "image_embeddings": p._embedding.tensors["image_embeddings"], "point_coords": coords[None],
+            "point_labels": np.array([[2, 3]], np.float32), "mask_input": np.zeros((1, 1, 256, 256), np.float32),
+            "has_mask_input": np.zeros(1, np.float32), "orig_im_size": np.array(image.shape[:2], np.float32)})
+        sel = slice(1, 4) if multimask else slice(0, 1)
+        assert np.allclose(pred.scores, iou[0, sel], atol=1e-6)
+        agree = (pred.masks == (masks[0, sel] > 0)).mean()
+        assert agree > 0.999, agree

@@ -12,6 +12,7 @@ tensors are missing or wrong with a message listing what was expected and what w
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,13 +71,37 @@ class Embedding:
     extra: dict = field(default_factory=dict)
 
 
-def _session(path: Path):
+def _session(path: Path, graph: bytes | None = None):
+    """A CPU session of ``path`` (or of ``graph``, a model made from it); OMP_NUM_THREADS, where set (e.g. by Ray
+    for a task), caps its threads like torch's."""
     import onnxruntime as ort
 
+    options = ort.SessionOptions()
+    threads = os.environ.get("OMP_NUM_THREADS", "")
+    options.intra_op_num_threads = int(threads) if threads.isdigit() else 0
     try:
-        return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(graph if graph is not None else str(path), options,
+                                    providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types for a bad file
         raise InputError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:200]})") from None
+
+
+def _low_res_decoder(path: Path, full):
+    """The SAM v1 decoder cut to what it computes before upsampling (predicted IoU and low-res logits).
+    The export also upsamples all four masks to 1024² and to the image size inside the graph — half the
+    decoder's time (onnxruntime runs every node, wanted or not); the adapter upsamples only what it returns.
+    Where a graph cannot be cut, the whole one is used."""
+    import onnx
+    import onnx.utils
+
+    inputs = sorted(SAM1_DECODER_INPUTS - {"orig_im_size"})
+    try:
+        cut = onnx.utils.Extractor(onnx.load(str(path))).extract_model(inputs, ["iou_predictions", "low_res_masks"])
+    except Exception:  # onnx raises many types for graphs it cannot walk; the full graph still works
+        return full, False
+    if {i.name for i in cut.graph.input} != set(inputs):
+        return full, False
+    return _session(path, cut.SerializeToString()), True
 
 
 def _signature(sess) -> tuple[dict[str, tuple], dict[str, tuple]]:
@@ -111,8 +136,9 @@ SAM2_ENCODER_OUTPUTS = {"high_res_feats_0", "high_res_feats_1", "image_embed"}
 class Sam1Onnx(OnnxSegmenter):
     name = "sam1"
 
-    def __init__(self, encoder_path: Path, encoder, decoder):
-        self.encoder, self.decoder = encoder, decoder
+    def __init__(self, encoder_path: Path, encoder, decoder, decoder_path: Path):
+        self.encoder = encoder
+        self.decoder, self.cut = _low_res_decoder(decoder_path, decoder)
         self.transform = ResizeLongestSide(1024)
         ins, outs = _signature(encoder)
         if "image_embeddings" not in outs:
@@ -149,12 +175,14 @@ class Sam1Onnx(OnnxSegmenter):
                 "mask_input": (np.asarray(p.mask_input, np.float32).reshape(1, 1, LOW_RES, LOW_RES) if has_mask
                                else np.zeros((1, 1, LOW_RES, LOW_RES), np.float32)),
                 "has_mask_input": np.array([1.0 if has_mask else 0.0], np.float32),
-                "orig_im_size": np.array(embedding.original_size, np.float32),
             }
-            masks, iou, low = self.decoder.run(["masks", "iou_predictions", "low_res_masks"], feeds)
-            k = masks.shape[1]
-            sel = slice(1, 4) if (multimask and k == 4) else slice(0, 1)
-            out.append(Prediction(masks[0, sel] > 0, iou[0, sel].astype(np.float32), low[0, sel].astype(np.float32)))
+            if not self.cut:
+                feeds["orig_im_size"] = np.array(embedding.original_size, np.float32)
+            iou, low = self.decoder.run(["iou_predictions", "low_res_masks"], feeds)
+            sel = slice(1, 4) if (multimask and low.shape[1] == 4) else slice(0, 1)
+            low = low[0, sel].astype(np.float32)
+            masks = self.transform.postprocess_masks(low, embedding.original_size) > 0
+            out.append(Prediction(masks, iou[0, sel].astype(np.float32), low))
         return out
 
 
@@ -231,7 +259,7 @@ def load_segmenter(model: str | Path = "bundled") -> OnnxSegmenter:
     found = f"found inputs {sorted(ins)}, outputs {sorted(outs)}"
     if SAM1_DECODER_INPUTS <= set(ins) and SAM1_DECODER_OUTPUTS <= set(outs):
         _check_dtypes(dec_path, ins, SAM1_DECODER_INPUTS)
-        return Sam1Onnx(enc_path, encoder, decoder)
+        return Sam1Onnx(enc_path, encoder, decoder, dec_path)
     if SAM2_DECODER_INPUTS <= set(ins) and SAM2_DECODER_OUTPUTS <= set(outs):
         _check_dtypes(dec_path, ins, SAM2_DECODER_INPUTS)
         return Sam2Onnx(enc_path, encoder, decoder)

@@ -19,6 +19,14 @@ class Predictor:
         self._embedding = self.model.embed(image)
 
     @property
+    def embedding(self):
+        """The current image's embedding, to set again later with ``set_embedding`` instead of re-encoding."""
+        return self._require()
+
+    def set_embedding(self, embedding) -> None:
+        self._embedding = embedding
+
+    @property
     def image_size(self) -> tuple[int, int]:
         return self._require().original_size
 
