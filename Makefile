@@ -10,13 +10,14 @@ $(BIN)/annotate: pyproject.toml
 	python3 -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[test,batch]'
 	touch $@
 
 EX := examples/pair_0000
 demo: $(BIN)/annotate
 	$(BIN)/annotate pair --query $(EX)/query.mp4 --aux $(EX)/auxiliary.mp4 --ref $(EX)/reference.mp4 \
-		--prompts $(EX)/prompts.json --intrinsics 277.128,277.128,159.5,119.5 --out demo_out/pair | grep -v '^{'
+		--prompts $(EX)/prompts.json --no-proposals --intrinsics 277.128,277.128,159.5,119.5 --out demo_out/pair \
+		| grep -v '^{'
 	@echo "== the bundled VSCDNet scored against the labels just made"
 	$(BIN)/annotate -q score --labels demo_out/pair/labels --model bundled --ref $(EX)/reference.mp4 \
 		--query $(EX)/query.mp4 --out demo_out/predict | grep -v '^{'

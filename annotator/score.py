@@ -141,8 +141,8 @@ def score_pair(labels_dir: Path, pred_dir: Path, resolution: int | None = PAPER_
     empty = [s for s in scores if s.label_empty]
     flagged = [s for s in scores if s.change_score > flag_threshold]
     changed = [s for s in scores if not s.label_empty]
-    meta = _pair_meta(labels_dir)
-    return {
+    meta = _pair_meta(labels_dir, labels)
+    return {"biased": _biased(labels, pred_dir),
         "labels": str(labels_dir), "pred": str(pred_dir), "frames": len(scores),
         "labelled_frames": len(labels.frames), "scored_frames": frames, "same_query_recording": same_query,
         "f1": float(np.mean([s.f1 for s in scores])), "iou": float(np.mean([s.iou for s in scores])),
@@ -159,12 +159,24 @@ def score_pair(labels_dir: Path, pred_dir: Path, resolution: int | None = PAPER_
     }
 
 
-def _pair_meta(labels_dir: Path) -> dict:
-    """Video length and change count from a generated pair's meta.json, when there is one."""
-    if not (labels_dir.parent / "meta.json").is_file():
-        return {}
-    meta = read_meta(labels_dir.parent)
-    return {"length": meta["recordings"]["query"]["frames"], "changes": meta["changes"]["total"]}
+def _biased(labels: LabelSet, pred_dir: Path) -> str | None:
+    """Why the score is biased toward the model, when the labels were made with its own proposals."""
+    proposals = labels.index.get("proposals") or {}
+    if proposals.get("method") != "vscdnet" or not (pred_dir / "predictions.json").is_file():
+        return None
+    used = [c for c in proposals.get("candidates", []) if c.get("status", "").startswith("confirmed")]
+    return (f"the labels hold {len(used)} object(s) proposed by VSCDNet ({proposals.get('model')}); scoring VSCDNet "
+            "against them is biased toward the model") if used else None
+
+
+def _pair_meta(labels_dir: Path, labels: LabelSet) -> dict:
+    """Video length and change count: from a generated pair's meta.json, else from what annotate pair
+    recorded (the query's length and the labelled objects)."""
+    if (labels_dir.parent / "meta.json").is_file():
+        meta = read_meta(labels_dir.parent)
+        return {"length": meta["recordings"]["query"]["frames"], "changes": meta["changes"]["total"]}
+    index = labels.index
+    return {"length": index.get("query_frames"), "changes": len(index["objects"]) if "objects" in index else None}
 
 
 def _pairs(labels_root: Path, pred_root: Path) -> list[tuple[Path, Path]]:
@@ -200,12 +212,18 @@ def _summary(rows: list[dict]) -> dict:
 
 def main(labels_root: Path, pred_root: Path, resolution: int | None = PAPER_RESOLUTION,
          flag_threshold: float = 0.005) -> dict:
+    """Score one pair or a folder of pairs (predictions named as the pairs)."""
+    return score_set(_pairs(Path(labels_root), Path(pred_root)), resolution, flag_threshold)
+
+
+def score_set(pairs: list[tuple[Path, Path]], resolution: int | None = PAPER_RESOLUTION,
+              flag_threshold: float = 0.005) -> dict:
+    """Every (labels, predictions) pair scored, their mean, and the paper's strata (video length, changes)."""
     if resolution is not None and resolution < MIN_RESOLUTION:
         raise InputError(f"resolution {resolution}: below {MIN_RESOLUTION} the masks collapse and F1 means nothing; "
                          f"score at {PAPER_RESOLUTION} (the paper's) or natively")
     if not 0 <= flag_threshold < 1:
         raise InputError(f"flag threshold {flag_threshold}: a share of the frame, 0 <= t < 1")
-    pairs = _pairs(Path(labels_root), Path(pred_root))
     rows = [score_pair(lab, pred, resolution, flag_threshold) for lab, pred in pairs]
     strata = {}
     for key, bins in (("video_length", LENGTH_BINS), ("changes", CHANGE_BINS)):
@@ -235,13 +253,16 @@ def table(result: dict) -> str:
 
     lines = [f"{'pair':40s} {'frames':>6s}  {'F1':>6s} {'IoU':>6s} {'prec':>6s} {'rec':>6s} {'FA':>6s} {'hit':>6s}"]
     for r in result["pairs"]:
-        name = Path(r["labels"]).parent.name if Path(r["labels"]).name == "gt" else Path(r["labels"]).name
+        name = Path(r["labels"]).parent.name if Path(r["labels"]).name in ("gt", "labels") else Path(r["labels"]).name
         lines.append(f"{name[:40]:40s} {r['frames']:6d}  {fmt(r['f1'])} {fmt(r['iou'])} {fmt(r['precision'])} "
                      f"{fmt(r['recall'])} {fmt(r['false_alarm_rate'])} {fmt(r['flag_hit_rate'])}")
     for r in result["pairs"]:
         if r["frames"] < r["labelled_frames"]:
             lines.append(f"  {Path(r['pred']).name}: scored the {r['frames']} of {r['labelled_frames']} labelled "
                          f"frames that have predictions (frames {_ranges(r['scored_frames'])})")
+    for r in result["pairs"]:
+        if r["biased"]:
+            lines.append(f"  note ({Path(r['labels']).parent.name}): {r['biased']}")
     o = result["overall"]
     lines.append(f"{'overall (mean over pairs)':40s} {o['pairs']:6d}  {fmt(o['f1'])} {fmt(o['iou'])} "
                  f"{fmt(o['precision'])} {fmt(o['recall'])} {fmt(o['false_alarm_rate'])} {fmt(o['flag_hit_rate'])}")

@@ -110,7 +110,7 @@ def test_annotate_pair_end_to_end_on_the_example(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["-q", "pair", "--query", str(EXAMPLE / "query.mp4"), "--aux", str(EXAMPLE / "auxiliary.mp4"),
             "--ref", str(EXAMPLE / "reference.mp4"), "--prompts", str(prompts_path), "--out", str(out),
-            "--warp", "homography"]
+            "--warp", "homography", "--no-proposals"]
     assert cli(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["objects"] == len(oracle.objects) and summary["frames"] == 66

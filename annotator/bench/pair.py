@@ -19,7 +19,8 @@ def _run(args: dict) -> dict:
     from pipelines.pair import pipeline
 
     pair = Path(args["pair"])
-    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=pair / "prompts.json", warp=args["warp"])
+    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=pair / "prompts.json", warp=args["warp"],
+                                                proposals=args["proposals"])
     t0 = time.perf_counter()
     result = pipeline.main(pipeline.confs["default"], inputs, Path(args["out"]), progress=False)
     return {"seconds": result.summary["seconds"], "total_s": round(time.perf_counter() - t0, 2),
@@ -27,26 +28,28 @@ def _run(args: dict) -> dict:
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
 
-def main(frames: int, size: list[int], changes: int, seed: int, warp: str, work: Path, progress: bool = True) -> dict:
+def main(frames: int, size: list[int], changes: int, seed: int, warp: str, work: Path, progress: bool = True,
+         proposals: bool = False) -> dict:
     conf = generate.make_conf("default", size=size, frames=[frames, frames], changes=[changes, changes])
     (pair,) = generate.main(conf, Path(work) / f"pairs_{frames}", pairs=1, seed=seed, progress=progress)
     write_oracle_prompts(pair)
     out = Path(work) / f"run_{frames}_{warp}_{time.time_ns()}"
     proc = subprocess.run([sys.executable, "-m", "annotator.bench.pair", json.dumps(
-        {"pair": str(pair), "out": str(out), "warp": warp})], capture_output=True, text=True)
+        {"pair": str(pair), "out": str(out), "warp": warp, "proposals": proposals})], capture_output=True, text=True)
     if proc.returncode:
         raise RuntimeError(f"benchmark process failed:\n{proc.stderr[-2000:]}")
     res = json.loads(proc.stdout.strip().splitlines()[-1])
-    res.update(size=size, warp=warp, query_fps=round(res["frames"] / res["total_s"], 2),
+    res.update(size=size, warp=warp, proposals=proposals, query_fps=round(res["frames"] / res["total_s"], 2),
                fps_per_stage={k: round(res["frames"] / v, 1) if v else None for k, v in res["seconds"].items()})
     return res
 
 
 def table(res: dict) -> str:
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in res["seconds"].items())
+    proposals = ", with proposals" if res["proposals"] else ""
     return (f"{res['frames']} query frames at {res['size'][0]}x{res['size'][1]}, {res['objects']} objects, warp "
-            f"{res['warp']}: {res['total_s']:.1f} s = {res['query_fps']:.2f} query frames/s ({stages}); peak memory "
-            f"{res['peak_rss_mb'] / 1024:.2f} GB")
+            f"{res['warp']}{proposals}: {res['total_s']:.1f} s = {res['query_fps']:.2f} query frames/s ({stages}); "
+            f"peak memory {res['peak_rss_mb'] / 1024:.2f} GB")
 
 
 if __name__ == "__main__":

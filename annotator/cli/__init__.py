@@ -14,7 +14,7 @@ import os
 import signal
 import sys
 
-from annotator.cli import data, label, matching, model, segmenter
+from annotator.cli import batch, data, label, matching, model, segmenter
 from annotator.errors import InputError
 
 
@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_commands(sub, groups["train"], groups["eval"], groups["bench"])
     matching.add_commands(sub, groups["eval"], groups["bench"])
     segmenter.add_commands(groups["train"], groups["eval"])
+    batch.add_commands(sub, groups["bench"])
     return parser
 
 
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's log lines, before pycolmap is imported
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
-        args.func(args)
+        status = args.func(args)  # a handler returns 1 where some of its work failed (a batch)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -75,4 +76,4 @@ def main(argv: list[str] | None = None) -> int:
         return 143 if isinstance(e, Terminated) else 130
     finally:
         signal.signal(signal.SIGTERM, previous)
-    return 0
+    return status or 0

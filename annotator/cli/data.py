@@ -9,7 +9,7 @@ from pathlib import Path
 from annotator.cli import options as opt
 
 
-def _synth_conf(args):
+def synth_conf(args):
     from annotator.synth import generate
 
     return generate.make_conf(args.preset, frames=args.frames, changes=args.changes, size=args.size,
@@ -24,7 +24,7 @@ def cmd_synth(args) -> None:
     opt.check_output(args.out)
     if args.export_paper:
         opt.check_output(args.export_paper, [args.out])
-    pairs = generate.main(_synth_conf(args), args.out, pairs=args.pairs, seed=args.seed, progress=not args.quiet,
+    pairs = generate.main(synth_conf(args), args.out, pairs=args.pairs, seed=args.seed, progress=not args.quiet,
                           force=args.force)
     print(f"{len(pairs)} pair(s) in {args.out}")
     if args.export_paper:
@@ -58,12 +58,12 @@ def cmd_ingest(args) -> None:
 def cmd_bench_synth(args) -> None:
     from annotator.bench import synth as benchmark
 
-    result = benchmark.main(_synth_conf(args), args.pairs, args.seed)
+    result = benchmark.main(synth_conf(args), args.pairs, args.seed)
     print(benchmark.table(result))
     print(json.dumps(result))
 
 
-def _add_synth_options(p: argparse.ArgumentParser) -> None:
+def add_synth_options(p: argparse.ArgumentParser) -> None:
     opt.add_pairs(p, 1)
     opt.add_seed(p, help="random seed; pair i depends only on (seed, i)")
     opt.add_preset(p)
@@ -90,7 +90,7 @@ def add_commands(sub, bench) -> None:
                        description="Generate reference/query/auxiliary recordings of procedural rooms with "
                                    "exact change masks, depth, instances and poses.")
     p.add_argument("--out", type=Path, required=True, help="output folder (pair_0000, pair_0001, ...)")
-    _add_synth_options(p)
+    add_synth_options(p)
     p.add_argument("--export-paper", type=Path, metavar="ROOT", help="also export to the paper's code layout")
     opt.add_force(p)
     p.set_defaults(func=cmd_synth)
@@ -123,5 +123,5 @@ def add_commands(sub, bench) -> None:
     p.set_defaults(func=cmd_ingest)
 
     b = bench.add_parser("synth", help="generation time per pair (run under 'taskset -c 0' for one core)")
-    _add_synth_options(b)
+    add_synth_options(b)
     b.set_defaults(func=cmd_bench_synth)

@@ -17,7 +17,7 @@ def cmd_pair(args) -> None:
         raise InputError(f"{args.segmenter}: no such segmenter; pass 'bundled' or your ONNX export's folder or file")
     sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
     inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.warp, args.intrinsics,
-                             sampling)
+                             sampling, proposals=not args.no_proposals)
     result = pipeline.main(pipeline.confs["default"], inputs, args.out, progress=not args.quiet, force=args.force,
                            verbose=args.verbose)
     print(pipeline.table(result.summary))
@@ -53,7 +53,7 @@ def cmd_bench_pair(args) -> None:
     from annotator.bench import pair
 
     with opt.work_folder(args.work) as work:
-        rows = [pair.main(n, args.size, args.changes, args.seed, args.warp, work, not args.quiet)
+        rows = [pair.main(n, args.size, args.changes, args.seed, args.warp, work, not args.quiet, args.proposals)
                 for n in args.lengths]
     for row in rows:
         print(pair.table(row))
@@ -64,7 +64,8 @@ def add_commands(sub, evaluate, bench) -> None:
     from annotator.label.union import WARPS
 
     p = sub.add_parser("pair", help="label a reference / query / auxiliary triple (warp-and-segment) with a review",
-                       description="Match the recordings, segment and propagate the prompted objects, warp the "
+                       description="Match the recordings, propose the changed objects (VSCDNet) and add the "
+                                   "prompted ones, segment and propagate each, warp the "
                                    "disappeared ones into the query, and write OUT/labels (masks, instances, "
                                    "labels.json, coco.json) and OUT/review.rrd; caches under OUT/work are reused.")
     p.add_argument("--query", type=Path, required=True, help="query video or image folder")
@@ -80,6 +81,8 @@ def add_commands(sub, evaluate, bench) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--stride", type=opt.COUNT, help="label every N-th query frame (default: every frame)")
     g.add_argument("--keyframes", type=opt.COUNT, metavar="T", help="label T query keyframes: linspace(0, L-1, T)")
+    p.add_argument("--no-proposals", action="store_true",
+                   help="label only the prompted objects (default: also propose the changed objects with VSCDNet)")
     p.add_argument("--spawn", action="store_true", help="open the review in the Rerun viewer when done")
     opt.add_force(p)
     p.set_defaults(func=cmd_pair)
@@ -90,8 +93,12 @@ def add_commands(sub, evaluate, bench) -> None:
 
     e = evaluate.add_parser("labels", help="annotate pair on generated pairs against their exact ground truth")
     opt.add_held_out_pairs(e, 3)
-    e.add_argument("--mode", choices=["oracle"], default="oracle",
-                   help="oracle: one box per changed object, on the frame where it is largest")
+    e.add_argument("--mode", choices=["oracle", "auto", "auto+fix"], default="oracle",
+                   help="oracle: one box per changed object, on the frame where it is largest (no proposals); "
+                        "auto: no prompts, the proposals only; auto+fix: the automatic run, then one oracle box "
+                        "per missed object and the removal of each invented one")
+    e.add_argument("--changes", type=opt.int_range(0, 200), metavar="LO-HI",
+                   help="changed objects per generated pair (0: no-change pairs, for the false alarms)")
     e.add_argument("--warp", choices=WARPS, default="auto")
     e.add_argument("--segmenter", default="bundled")
     e.add_argument("--data", type=Path, help="label these generated pairs instead of generating")
@@ -104,6 +111,7 @@ def add_commands(sub, evaluate, bench) -> None:
     b.add_argument("--size", type=opt.size, default=[640, 480])
     b.add_argument("--changes", type=opt.integer(0, 200), default=10, help="changed objects")
     b.add_argument("--warp", choices=WARPS, default="homography")
+    b.add_argument("--proposals", action="store_true", help="also propose objects (oracle prompts stay)")
     opt.add_seed(b)
     b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")
     b.set_defaults(func=cmd_bench_pair)

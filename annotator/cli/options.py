@@ -166,8 +166,8 @@ def held_out_pairs(args, work: Path) -> list[Path]:
 
     if getattr(args, "data", None):
         return find_pairs(args.data)
-    return generate.main(generate.make_conf(args.preset), work / "pairs", pairs=args.pairs, seed=args.seed,
-                         progress=not args.quiet)
+    conf = generate.make_conf(args.preset, changes=getattr(args, "changes", None))
+    return generate.main(conf, work / "pairs", pairs=args.pairs, seed=args.seed, progress=not args.quiet)
 
 
 def add_keyframes(p: argparse.ArgumentParser, help: str = "keyframes per video, linspace(0, L-1, T).round()") -> None:

@@ -50,55 +50,121 @@ def score_pair(pair: Path, labels_dir: Path, tracks) -> dict:
     gt, labels = LabelSet.open(pair / "gt"), LabelSet.open(labels_dir)
     overall = score.main(pair, labels_dir)["overall"]
     ids = {kind: [k for k, v in kinds.items() if v == kind] for kind in ("appeared", "disappeared")}
+    labelled = {kind: [int(k) for k, o in labels.index.get("objects", {}).items() if o["kind"] == kind]
+                for kind in ids}  # the labels' own ids (proposals are numbered apart from the truth)
     f1 = {kind: [] for kind in ids}
-    inter, union = dict.fromkeys(kinds, 0), dict.fromkeys(kinds, 0)
+    both, area_truth, area_pred = {}, {}, {}  # pixel counts over all frames: (truth id, label id), truth, label
+    empty = []
     for f in gt.frames:
         truth = gt.instances(f)
         pred = labels.instances(f) if f in labels.frames else np.zeros_like(truth)
+        if f in labels.frames:
+            empty.append(not pred.any())
         for kind, members in ids.items():  # frame-wise F1 with labels and truth restricted to one kind
-            f1[kind].append(score.score_frame(np.isin(truth, members), np.isin(pred, members), f,
-                                              score.PAPER_RESOLUTION).f1)
-        for oid in kinds:
-            inter[oid] += int(((truth == oid) & (pred == oid)).sum())
-            union[oid] += int(((truth == oid) | (pred == oid)).sum())
-    objects = {oid: inter[oid] / union[oid] if union[oid] else None for oid in kinds}
+            if members:
+                f1[kind].append(score.score_frame(np.isin(truth, members), np.isin(pred, labelled[kind]), f,
+                                                  score.PAPER_RESOLUTION).f1)
+        codes, counts = np.unique(truth.astype(np.int64) * 256 + pred, return_counts=True)
+        for code, n in zip(codes.tolist(), counts.tolist()):
+            g, p = divmod(code, 256)
+            area_truth[g] = area_truth.get(g, 0) + n
+            area_pred[p] = area_pred.get(p, 0) + n
+            if g and p:
+                both[(g, p)] = both.get((g, p), 0) + n
+    pairs_iou = {(g, p): n / (area_truth[g] + area_pred[p] - n) for (g, p), n in both.items() if g in kinds}
+    objects, precision = object_match(pairs_iou, {g for g in kinds if g in area_truth}, set(area_pred) - {0})
     found = [v >= FOUND_IOU for v in objects.values() if v is not None]
-    propagation = [iou(mask, instance_map(pair, t.recording, f) == t.id) for t in tracks for f, mask in t.masks.items()]
+    propagation = [iou(mask, instance_map(pair, t.recording, f) == t.id) for t in tracks for f, mask in t.masks.items()
+                   if t.source == "prompt"]  # a person's prompt carries the object's id (the oracle's)
     return {"pair": pair.name, "f1": overall["f1"], "iou": overall["iou"],
-            "f1_appeared": float(np.mean(f1["appeared"])), "f1_disappeared": float(np.mean(f1["disappeared"])),
+            "f1_appeared": float(np.mean(f1["appeared"])) if ids["appeared"] else None,
+            "f1_disappeared": float(np.mean(f1["disappeared"])) if ids["disappeared"] else None,
             "object_recall": float(np.mean(found)) if found else None,
-            "objects": len(kinds), "object_iou": {str(k): v for k, v in objects.items()},
+            "object_precision": float(np.mean(list(precision.values()))) if precision else None,
+            "false_alarm_rate": overall["false_alarm_rate"], "empty_frames_share": float(np.mean(empty)),
+            "objects": len(kinds), "labelled_objects": len(precision),
+            "object_iou": {str(k): v for k, v in objects.items()},
+            "missed": [k for k, v in objects.items() if v is None or v < FOUND_IOU],
+            "false_objects": [k for k, ok in precision.items() if not ok],
             "propagation_iou": float(np.mean(propagation)) if propagation else None}
+
+
+def object_match(pairs_iou: dict, visible: set[int], labelled: set[int]) -> tuple[dict, dict]:
+    """Per exact object seen in the query its best IoU with one labelled object (0 when none touches it),
+    and per labelled object whether it is some exact object (IoU >= FOUND_IOU): recall and precision at
+    the object level, whatever ids the labels use."""
+    best = {g: max((v for (gg, _), v in pairs_iou.items() if gg == g), default=0.0) for g in sorted(visible)}
+    precision = {p: any(v >= FOUND_IOU for (_, pp), v in pairs_iou.items() if pp == p) for p in sorted(labelled)}
+    return best, precision
+
+
+MODES = ("oracle", "auto", "auto+fix")
+
+
+def _fixes(pair: Path, meta: dict, row: dict) -> Prompts:
+    """What a reviewer adds to an automatic run: one oracle box for each object it missed, and the removal of
+    each object it invented."""
+    oracle = {o.id: o for o in oracle_prompts(pair, meta).objects}
+    return Prompts([oracle[g] for g in row["missed"] if g in oracle], remove=set(row["false_objects"]))
 
 
 def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "bundled",
          progress: bool = True) -> dict:
+    """``annotate pair`` on every pair in ``mode``: ``oracle`` (one box per changed object, no proposals),
+    ``auto`` (proposals only) or ``auto+fix`` (the automatic run, then the reviewer's fixes on top)."""
     from pipelines.pair import pipeline
 
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}")
     rows = []
     for pair in tqdm(pairs, desc="eval labels", disable=not progress):
         meta = read_meta(pair)
         out = Path(work) / pair.name
         prompts_path = out / "prompts.json"
-        if mode == "oracle":
-            write_json(prompts_path, dump(oracle_prompts(pair, meta)))
-        inputs = pipeline.Inputs.for_generated_pair(pair, prompts=prompts_path, segmenter=segmenter, warp=warp)
+        prompts = oracle_prompts(pair, meta) if mode == "oracle" else Prompts()
+        write_json(prompts_path, dump(prompts))
+        inputs = pipeline.Inputs.for_generated_pair(pair, prompts=prompts_path, segmenter=segmenter, warp=warp,
+                                                    proposals=mode != "oracle")
         result = pipeline.main(pipeline.confs["default"], inputs, out, progress=False)
-        rows.append(score_pair(pair, out / "labels", result.tracks))
-        rows[-1]["frames_flagged"] = result.summary["frames_flagged"]
-    keys = ("f1", "f1_appeared", "f1_disappeared", "object_recall", "propagation_iou")
-    overall = {k: float(np.mean([r[k] for r in rows if r[k] is not None])) for k in keys}
+        row = score_pair(pair, out / "labels", result.tracks)
+        row["prompts"] = len(prompts.objects)
+        if mode == "auto+fix":
+            fixes = _fixes(pair, meta, row)
+            write_json(prompts_path, dump(fixes))
+            result = pipeline.main(pipeline.confs["default"], inputs, out, progress=False)
+            before = {k: row[k] for k in ("f1", "object_recall", "object_precision")}
+            row = score_pair(pair, out / "labels", result.tracks)
+            row.update(prompts=len(fixes.objects) + len(fixes.remove), boxes_added=len(fixes.objects),
+                       removed=len(fixes.remove), before_fixes=before)
+        row["oracle_prompts"] = len(oracle_prompts(pair, meta).objects) if mode != "oracle" else row["prompts"]
+        row["frames_flagged"] = result.summary["frames_flagged"]
+        row["proposals"] = result.summary["proposals"]
+        rows.append(row)
+    keys = ("f1", "f1_appeared", "f1_disappeared", "object_recall", "object_precision", "false_alarm_rate",
+            "empty_frames_share", "propagation_iou", "prompts", "oracle_prompts")
+    overall = {k: _mean([r[k] for r in rows]) for k in keys}
     return {"mode": mode, "warp": warp, "pairs": rows, "overall": overall}
+
+
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
 
 
 def table(result: dict) -> str:
     def fmt(v):
-        return "  -  " if v is None else f"{v:.3f}"
+        return "  -  " if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
-    lines = [f"{'pair':12s} {'F1':>6s} {'app.':>6s} {'dis.':>6s} {'recall':>6s} {'prop.':>6s}"]
+    cols = (("F1", "f1"), ("app.", "f1_appeared"), ("dis.", "f1_disappeared"), ("recall", "object_recall"),
+            ("prec.", "object_precision"), ("FA", "false_alarm_rate"), ("empty", "empty_frames_share"),
+            ("prop.", "propagation_iou"), ("prompts", "prompts"))
+    lines = [f"{'pair':12s} " + " ".join(f"{c:>7s}" for c, _ in cols)]
     for r in result["pairs"] + [dict(result["overall"], pair="overall")]:
-        lines.append(f"{r['pair']:12s} {fmt(r['f1']):>6s} {fmt(r['f1_appeared']):>6s} {fmt(r['f1_disappeared']):>6s} "
-                     f"{fmt(r['object_recall']):>6s} {fmt(r['propagation_iou']):>6s}")
+        lines.append(f"{r['pair']:12s} " + " ".join(f"{fmt(r[k]):>7s}" for _, k in cols))
+    if result["mode"] != "oracle":
+        o = result["overall"]
+        lines.append(f"mode {result['mode']}: {fmt(o['prompts'])} prompts per pair against {fmt(o['oracle_prompts'])} "
+                     "for the oracle (one box per changed object)")
     return "\n".join(lines)
 
 

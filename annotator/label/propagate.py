@@ -27,7 +27,8 @@ from annotator.segment.predictor import Predictor
 
 confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
                      "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
-                     "match": match.confs["mnn-ratio"]}}
+                     "match": match.confs["mnn-ratio"], "kept_embeddings": 64}}
+# kept_embeddings: frames the forward sweep embeds and the backward sweep will need again are kept (4 MB each)
 # max_appearance_change: Bhattacharyya distance of the hue-saturation histograms of the object's mask in two
 # neighbouring frames; above it the moved box holds something else (a wide pan, a lost track)
 
@@ -46,7 +47,7 @@ def _grow(box, margin: float, size: tuple[int, int]):
     return max(0.0, x0 - dx), max(0.0, y0 - dy), min(float(w), x1 + dx), min(float(h), y1 + dy)
 
 
-class _Motion:
+class Motion:
     """Feature matches between two working frames of one recording (computed once per pair)."""
 
     def __init__(self, conf: dict, features: FeatureSet):
@@ -126,8 +127,10 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
     prompts = {o.id: {working_frame(frames, p.frame): _scaled(p, sx, sy) for p in o.prompts} for o in objects}
     tracks = {o.id: ObjectTrack(o.id, o.kind, o.recording, source="prompt", prompt_frames=sorted(prompts[o.id]),
                                 label=o.label) for o in objects}
-    motion = _Motion(conf, features)
-    embedded = {"frame": None}
+    motion = Motion(conf, features)
+    embedded = {"frame": None, "forward": True}
+    revisited = max(min(p) for p in prompts.values()) if prompts else 0  # the backward sweep works below it
+    kept: dict[int, object] = {}
     images: dict[int, np.ndarray] = {}
 
     def image(f: int) -> np.ndarray:
@@ -138,9 +141,16 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         return images[f]
 
     def embed(f: int):
-        if embedded["frame"] != f:
+        if embedded["frame"] == f:
+            return
+        if f in kept:
+            predictor.set_embedding(kept.pop(f))
+        else:
             predictor.set_image(image(f))
-            embedded["frame"] = f
+            again = embedded["forward"] and f < revisited  # the backward sweep comes back to this frame
+            if again and len(kept) < conf["kept_embeddings"]:
+                kept[f] = predictor.embedding
+        embedded["frame"] = f
 
     def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
         """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded)."""
@@ -183,7 +193,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
                 if state[oid] is None:
                     del state[oid]
         bar.update()
-    state = {}
+    state, embedded["forward"] = {}, False
     for f in range(n - 1, -1, -1):  # backward from each object's first prompt
         for oid, track in tracks.items():
             first = min(prompts[oid])

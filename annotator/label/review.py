@@ -4,6 +4,9 @@
                                    class 0 transparent), query/boxes: each object's box and id
     query/warped/<id>              a disappeared object's warped mask from every source, before
                                    the majority vote (query/warped/<id>/<k>)
+    query/candidates, proposals    the automatic proposals: on their query keyframes their boxes
+                                   (confirmed and rejected), and a table of every candidate group
+                                   (kind, frames, box, score, status)
     auxiliary/…, reference/…       the matched frame of each recording with the objects' masks there
     metrics/per_frame/…            match confidence, label area, flag count; metrics/inliers/…:
                                    a reviewer scrolls the time series to the bad frames
@@ -48,7 +51,7 @@ def _boxes(ids: np.ndarray):
                       class_ids=classes, labels=[str(c) for c in classes])
 
 
-def _blueprint(targets: list[str], has_3d: bool):
+def _blueprint(targets: list[str], has_3d: bool, has_proposals: bool = False):
     import rerun.blueprint as rrb
 
     views = [rrb.Spatial2DView(origin="query", name="query + label")]
@@ -57,11 +60,42 @@ def _blueprint(targets: list[str], has_3d: bool):
              rrb.TimeSeriesView(origin="metrics/inliers", name="verified inliers of the matched frames")]
     if has_3d:
         right.append(rrb.Spatial3DView(origin="world", name="cameras and points"))
+    if has_proposals:
+        right.append(rrb.TextDocumentView(origin="proposals", name="proposed objects and rejected candidates"))
     return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*views), rrb.Vertical(*right)), collapse_panels=True)
 
 
-def write(path: Path, matched, model, tracks, records: list[dict]) -> Path:
-    """Write the recording to ``path`` (under a temporary name, renamed when complete)."""
+def _proposal_table(record: dict) -> str:
+    rows = ["| id | kind | seen in | frames | box (source px) | score | status |", "|---|---|---|---|---|---|---|"]
+    for c in record["candidates"]:
+        rows.append(f"| {c['id'] or '-'} | {c['kind']} | {c['recording']} | {', '.join(map(str, c['frames']))} | "
+                    f"{', '.join(f'{v:.0f}' for v in c['box'])} | {c['score']:.2f} | {c['status']} |")
+    return f"Proposals ({record['method']}, model {record['model']})\n\n" + "\n".join(rows)
+
+
+def _candidate_boxes(record: dict | None, query) -> dict[int, list[dict]]:
+    """Query-keyframe candidates by source frame, boxes scaled to the working frames."""
+    sx, sy = query.size[0] / query.source_size[0], query.size[1] / query.source_size[1]
+    out: dict[int, list[dict]] = {}
+    for c in (record or {}).get("candidates", []):
+        if c["recording"] == "query":
+            x0, y0, x1, y1 = c["box"]
+            out.setdefault(c["frame"], []).append(dict(c, box=[x0 * sx, y0 * sy, x1 * sx, y1 * sy]))
+    return out
+
+
+def _candidates_at(found: list[dict]):
+    import rerun as rr
+
+    return rr.Boxes2D(array=np.array([c["box"] for c in found], np.float32).reshape(-1, 4),
+                      array_format=rr.Box2DFormat.XYXY,
+                      labels=[f"proposed {c['id']}" if c["id"] else "rejected candidate" for c in found],
+                      colors=[(255, 210, 0) if c["id"] else (150, 150, 150) for c in found])
+
+
+def write(path: Path, matched, model, tracks, records: list[dict], proposals: dict | None = None) -> Path:
+    """Write the recording to ``path`` (under a temporary name, renamed when complete); ``proposals`` is what
+    labels.json says of the automatic proposals, when there were any."""
     import rerun as rr
 
     query = matched.frames["query"]
@@ -70,12 +104,16 @@ def write(path: Path, matched, model, tracks, records: list[dict]) -> Path:
     with atomic_file(Path(path)) as tmp:
         stream = rr.RecordingStream("vscd-annotator review")
         stream.save(str(tmp))
-        stream.send_blueprint(_blueprint(targets, bool(model is not None and model.ok)))
+        stream.send_blueprint(_blueprint(targets, bool(model is not None and model.ok), proposals is not None))
         context = _context(tracks)
         for root in ("query", *targets):
             stream.log(root, rr.AnnotationContext(context), static=True)
         if model is not None and model.ok:
             _log_3d(stream, model, matched)
+        if proposals is not None:
+            stream.log("proposals", rr.TextDocument(_proposal_table(proposals), media_type=rr.MediaType.MARKDOWN),
+                       static=True)
+        candidates = _candidate_boxes(proposals, query)
         for q, rec in enumerate(records):
             stream.set_time("frame", sequence=rec["frame"])
             ids = rec["ids"]
@@ -84,6 +122,8 @@ def write(path: Path, matched, model, tracks, records: list[dict]) -> Path:
             stream.log("query/image", rr.Image(query.image(q)).compress(jpeg_quality=JPEG_QUALITY))
             stream.log("query/label", rr.SegmentationImage(ids, opacity=0.5))
             stream.log("query/boxes", _boxes(ids))
+            if proposals is not None:
+                stream.log("query/candidates", _candidates_at(candidates.get(rec["frame"], [])))
             for oid, obj in rec["objects"].items():
                 for k, mask in enumerate(obj.get("warped", [])):
                     warped = rr.SegmentationImage(mask.astype(np.uint8) * oid, opacity=0.3)

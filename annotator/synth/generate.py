@@ -218,27 +218,43 @@ def _is_done(final: Path, conf: dict, seed: int, index: int) -> bool:
         return False
 
 
+def check_pair_folders(conf: dict, out_dir: Path, pairs: int, seed: int, force: bool = False) -> list[int]:
+    """The indices of the pairs still to generate; a pair folder that holds anything else (a pair made
+    with other settings, a user's files) is refused before any work, unless ``force``."""
+    todo = [i for i in range(pairs) if not _is_done(Path(out_dir) / f"pair_{i:04d}", conf, seed, i)]
+    for i in todo:
+        if (Path(out_dir) / f"pair_{i:04d}").exists() and not force:
+            raise InputError(f"{Path(out_dir) / f'pair_{i:04d}'}: holds a pair made with other settings or files "
+                             "'annotate synth' did not write; give another --out, or add --force to replace it")
+    return todo
+
+
+def generate_one(conf: dict, out_dir: Path, seed: int, index: int, force: bool = False,
+                 progress: bool = False) -> Path:
+    """Pair ``index`` of ``seed`` into ``out_dir/pair_<index>`` (kept when already complete)."""
+    final = Path(out_dir) / f"pair_{index:04d}"
+    if _is_done(final, conf, seed, index):
+        return final
+    t0 = time.perf_counter()
+    with atomic_dir(final, "synth", force) as tmp:
+        meta = _generate_pair(conf, seed, index, tmp, progress)
+        write_json(tmp / "meta.json", meta)
+    if progress:
+        c = meta["changes"]
+        print(f"{final}: {c['total']} changes ({c['appeared']} appeared, {c['disappeared']} disappeared), "
+              f"frames {[r['frames'] for r in meta['recordings'].values()]}, {time.perf_counter() - t0:.1f} s")
+    return final
+
+
+def read_changes(pair: Path) -> dict:
+    """A generated pair's change counts (total, appeared, disappeared, ...) from its meta.json."""
+    return json.loads((Path(pair) / "meta.json").read_text())["changes"]
+
+
 def main(conf: dict, out_dir: Path, pairs: int = 1, seed: int = 0, progress: bool = True,
          force: bool = False) -> list[Path]:
     """Generate ``pairs`` pair folders ``out_dir/pair_0000 ...``; existing complete pairs made
-    with the same configuration and seed are kept (a rerun does no work). A pair folder that
-    holds anything else (a pair made with other settings, a user's files) is refused before any
-    work, unless ``force``."""
-    out_dir = Path(out_dir)
-    finals = [out_dir / f"pair_{index:04d}" for index in range(pairs)]
-    todo = [i for i, final in enumerate(finals) if not _is_done(final, conf, seed, i)]
-    for i in todo:
-        if finals[i].exists() and not force:
-            raise InputError(f"{finals[i]}: holds a pair made with other settings or files 'annotate synth' did not "
-                             "write; give another --out, or add --force to replace it")
-    for index in todo:
-        final = finals[index]
-        t0 = time.perf_counter()
-        with atomic_dir(final, "synth", force) as tmp:
-            meta = _generate_pair(conf, seed, index, tmp, progress)
-            write_json(tmp / "meta.json", meta)
-        if progress:
-            c = meta["changes"]
-            print(f"{final}: {c['total']} changes ({c['appeared']} appeared, {c['disappeared']} disappeared), "
-                  f"frames {[r['frames'] for r in meta['recordings'].values()]}, {time.perf_counter() - t0:.1f} s")
-    return finals
+    with the same configuration and seed are kept (a rerun does no work)."""
+    for index in check_pair_folders(conf, out_dir, pairs, seed, force):
+        generate_one(conf, out_dir, seed, index, force, progress)
+    return [Path(out_dir) / f"pair_{index:04d}" for index in range(pairs)]

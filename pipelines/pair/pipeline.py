@@ -2,26 +2,31 @@
 conf name (hloc's shape: each stage reads the files the previous one wrote, under ``out/work``).
 
     ingest → features → retrieval → matches (query → auxiliary; query → reference where an object is prompted there)
-           → colmap (unless --warp homography) → tracks (prompts + segmenter propagation,
+           → colmap (unless --warp homography) → tracks (proposals + prompts, propagated by the segmenter;
            or any mask source) → union (labels/, labels/coco.json) → review.rrd
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from annotator.geometry import PinholeCamera
+from annotator.io.atomic import write_json
 from annotator.io.pairs import read_meta
 from annotator.io.recording import fingerprint, open_recording
 from annotator.label import prompts as prompts_file
-from annotator.label import propagate, review, union
+from annotator.label import proposals, propagate, review, union
 from annotator.label.tracks import MaskSource
 from annotator.matching import chain
 from annotator.warps import colmap
 
-confs = {"default": {"chain": "default", "colmap": "default", "propagate": "default", "union": "default"}}
+SUMMARY = "summary.json"
+confs = {"default": {"chain": "default", "colmap": "default", "propagate": "default", "proposals": "vscdnet",
+                     "union": "default"}}
 
 
 @dataclass
@@ -34,7 +39,18 @@ class Inputs:
     warp: str = "auto"
     intrinsics: list[float] | None = None  # fx, fy, cx, cy at the source resolution
     query_sampling: dict | None = None  # {"stride": N} or {"keyframes": T}: the query frames labelled
-    source: MaskSource | None = None  # instead of prompts (ground truth, proposals)
+    proposals: bool = True  # propose the changed objects (besides the prompted ones)
+    source: MaskSource | None = None  # instead of prompts and proposals (e.g. the exact ground truth)
+
+    def key(self) -> str:
+        """Identifies what a run of these inputs produces: the recordings' content, the prompts and the options."""
+        parts = {"segmenter": self.segmenter, "warp": self.warp, "intrinsics": self.intrinsics,
+                 "query_sampling": self.query_sampling, "proposals": self.proposals,
+                 "prompts": hashlib.sha1(Path(self.prompts).read_bytes()).hexdigest() if self.prompts else None}
+        for name in ("query", "auxiliary", "reference"):
+            path = getattr(self, name)
+            parts[name] = None if path is None else [str(Path(path).resolve()), fingerprint(path)]
+        return hashlib.sha1(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
     @classmethod
     def for_generated_pair(cls, pair: Path, **kwargs) -> "Inputs":
@@ -55,12 +71,14 @@ class Result:
 def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bool = False,
          verbose: bool = False) -> Result:
     out, work = Path(out), Path(out) / "work"
+    inputs_key = inputs.key() if inputs.source is None else None
     recordings = {"query": inputs.query, "auxiliary": inputs.auxiliary}
     if inputs.reference is not None:
         recordings["reference"] = inputs.reference
     given = {name: (rec.num_frames, rec.size) for name, rec in
              ((name, open_recording(path)) for name, path in recordings.items())}
     prompts = prompts_file.load(inputs.prompts, given) if inputs.prompts else prompts_file.Prompts()  # before any work
+    given_recordings = dict(recordings)
     if not any(o.recording == "reference" for o in prompts.objects):  # matched only when an object is found there
         recordings.pop("reference", None)
     seconds, clock = {}, time.perf_counter()
@@ -80,20 +98,28 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
         intrinsics = PinholeCamera(*inputs.intrinsics, *fq.source_size).scaled(*fq.size) if inputs.intrinsics else None
         model = colmap.reconstruct(colmap.confs[conf["colmap"]], matched, work, intrinsics, verbose=verbose)
         lap("colmap")
-    source = inputs.source or propagate.PromptSource(propagate.confs[conf["propagate"]], prompts, inputs.segmenter,
-                                                     matched.features, work / "objects", progress)
+    source = inputs.source
+    if source is None and inputs.proposals:
+        source = proposals.ProposalSource(proposals.confs[conf["proposals"]], propagate.confs[conf["propagate"]],
+                                          prompts, inputs.segmenter, given_recordings, matched.features, work,
+                                          progress)
+    elif source is None:
+        source = propagate.PromptSource(propagate.confs[conf["propagate"]], prompts, inputs.segmenter,
+                                        matched.features, work / "objects", progress)
     tracks = source.tracks(frames)
     lap("tracks")
     extra = {"query": str(inputs.query.resolve()), "query_fingerprint": fingerprint(inputs.query),
+             "query_frames": given["query"][0],
              "reference": str(inputs.reference.resolve()) if inputs.reference else None,
              "auxiliary": str(inputs.auxiliary.resolve()),
              "prompts": str(inputs.prompts) if inputs.prompts else None, "mask_source": source.name,
-             "warp": inputs.warp, "no_change_frames": sorted(prompts.no_change_frames)}
+             "warp": inputs.warp, "no_change_frames": sorted(prompts.no_change_frames),
+             "proposals": source.record() if isinstance(source, proposals.ProposalSource) else None}
     labels, records = union.main(dict(union.confs[conf["union"]], warp=inputs.warp),
                                  union.Inputs(matched, model, tracks, prompts.no_change_frames,
                                               f"annotate pair ({source.name})", extra), out, force)
     lap("union")
-    rrd = review.write(out / "review.rrd", matched, model, tracks, records)
+    rrd = review.write(out / "review.rrd", matched, model, tracks, records, extra["proposals"])
     lap("review")
     summary = {"objects": len(tracks), "frames": len(records),
                "frames_with_change": sum(bool(r["ids"].any()) for r in records),
@@ -101,17 +127,31 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
                "coco": str(labels / "coco.json"), "review": str(rrd),
                "reconstruction": colmap.summary(model, frames) if model is not None else None,
                "recomputed_objects": getattr(source, "recomputed", None),
-               "per_object": {t.id: {"kind": t.kind, "frames": len(t.masks), "stops": t.stops} for t in tracks},
-               "seconds": seconds}
+               "per_object": {t.id: {"kind": t.kind, "source": t.source, "frames": len(t.masks), "stops": t.stops}
+                              for t in tracks},
+               "proposals": _proposal_counts(extra["proposals"]),
+               "seconds": seconds, "inputs_key": inputs_key}
+    write_json(out / SUMMARY, summary)  # last: a finished run (what 'annotate batch' skips on a rerun)
     return Result(summary, tracks)
+
+
+def _proposal_counts(record: dict | None) -> dict | None:
+    if record is None:
+        return None
+    statuses = [c["status"].split(":")[0].split(",")[0] for c in record["candidates"]]
+    return {s: statuses.count(s) for s in sorted(set(statuses))}
 
 
 def table(result: dict) -> str:
     lines = [f"{result['objects']} object(s), {result['frames']} query frames labelled, "
              f"{result['frames_with_change']} with change, {result['frames_flagged']} flagged for review"]
+    if result.get("proposals") is not None:
+        counts = ", ".join(f"{n} {s}" for s, n in result["proposals"].items()) or "none"
+        lines.append(f"  proposals (VSCDNet): {counts} (labels.json 'proposals' lists each, with its box)")
     for oid, o in result["per_object"].items():
         stops = "; ".join(o["stops"]) or "visible to the end"
-        lines.append(f"  object {oid} ({o['kind']}): segmented in {o['frames']} frames; stopped: {stops}")
+        lines.append(f"  object {oid} ({o['kind']}, {o['source']}): segmented in {o['frames']} frames; "
+                     f"stopped: {stops}")
     if result["reconstruction"] is not None:
         lines.append("  " + colmap.summary_line(result["reconstruction"]))
     lines += [f"labels: {result['labels']} (COCO-RLE: {result['coco']})", f"review: {result['review']}  "

@@ -1,0 +1,302 @@
+"""Automatic change discovery: the changed objects proposed without prompts, confirmed over frames.
+
+The evidence is learned, not pixel differences (those fire on every lighting change): the bundled
+VSCDNet marks what its query frames show that its reference frames do not, and it runs with any
+roles.
+
+* **disappeared**: VSCDNet with the *query* recording as reference and the *auxiliary* recording
+  as query marks, on auxiliary keyframes, what the query no longer holds (a near-same-view
+  comparison: the auxiliary path replays the query's);
+* **appeared**: VSCDNet with the reference as reference and the query as query marks, on query
+  keyframes, what the reference does not hold (cross-view).
+
+Each keyframe's mask (the model's calibrated threshold, regions ≥ ``min_area`` of the frame) gives
+one candidate box per region. Candidates on neighbouring keyframes of one recording are the same
+object when the feature motion between the two frames carries one box onto the other (box IoU ≥
+``link_iou``). A group is **confirmed** when it is seen on ≥ ``confirm_frames`` keyframes or once
+with a mean probability ≥ ``confirm_score``; it becomes an object prompted by one box on the
+keyframe where it is largest, and is propagated like a person's prompt. The other groups are kept
+as rejected candidates for the reviewer. Proposed objects are numbered from ``first_id`` (128).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from annotator.errors import CACHE_ERRORS
+from annotator.ingest import FrameSet
+from annotator.io.atomic import write_json
+from annotator.io.recording import fingerprint
+from annotator.label.prompts import FramePrompt, ObjectPrompt, Prompts
+from annotator.label.propagate import Motion, PromptSource, box_of, working_frame
+from annotator.label.tracks import MaskSource, ObjectTrack
+from annotator.matching.features import FeatureSet
+from annotator.metrics import iou
+
+confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "link_iou": 0.3, "link_gap": 2,
+                     "confirm_frames": 2, "confirm_score": 0.9, "veto": 0.5, "merge_iou": 0.5, "first_id": 128,
+                     "max_objects": 128}}
+ROLES = {"disappeared": ("query", "auxiliary"), "appeared": ("reference", "query")}  # kind -> (reference, query)
+VETO = ("auxiliary", "query")  # VSCDNet's query-frame masks hold M_app ∪ M_dis: this run marks the M_dis part
+
+
+@dataclass
+class Candidate:
+    """One region of one keyframe's change mask."""
+
+    kind: str
+    recording: str  # where it was seen (the role "query" of its VSCDNet run)
+    frame: int  # source frame number
+    box: tuple[float, float, float, float]  # source pixels
+    area: float  # share of the frame
+    score: float  # mean change probability inside the region
+    veto: float | None = None  # appeared: mean probability of the auxiliary → query run there (a disappeared place)
+    group: int = -1
+
+
+@dataclass
+class Proposal:
+    """A group of candidates: one object when confirmed (``id`` set), else a rejected candidate."""
+
+    kind: str
+    recording: str
+    frames: list[int]
+    best: Candidate  # the largest sighting: where the object is prompted
+    score: float  # the best sighting's mean probability
+    confirmed: bool
+    id: int | None = None
+    status: str = ""  # confirmed | rejected: why | removed by the prompts file | a person's object there
+
+    def prompt(self) -> ObjectPrompt:
+        return ObjectPrompt(self.id, self.kind, self.recording, (FramePrompt(self.best.frame, self.best.box),),
+                            label=f"proposed {self.kind}")
+
+    def record(self) -> dict:
+        return {"id": self.id, "kind": self.kind, "recording": self.recording, "frames": self.frames,
+                "frame": self.best.frame, "box": [round(v, 1) for v in self.best.box],
+                "score": round(self.score, 3), "status": self.status}
+
+
+def _overlap(a: ObjectTrack, b: ObjectTrack) -> float:
+    """Mean mask IoU of two tracks on the frames both hold (0 when none)."""
+    common = sorted(set(a.masks) & set(b.masks))
+    return float(np.mean([iou(a.masks[f], b.masks[f]) for f in common])) if common else 0.0
+
+
+def box_iou(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def regions(prob: np.ndarray, threshold: float, min_area: float) -> list[tuple[tuple, float, float, np.ndarray]]:
+    """(box, area share, mean probability, pixels) of every region of ``prob >= threshold`` of at least
+    ``min_area``."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((prob >= threshold).astype(np.uint8), connectivity=8)
+    out = []
+    for i in range(1, n):
+        x, y, w, h, area = stats[i]
+        if area >= min_area * prob.size:
+            pixels = labels == i
+            out.append(((float(x), float(y), float(x + w), float(y + h)), float(area / prob.size),
+                        float(prob[pixels].mean()), pixels))
+    return out
+
+
+def _model_key(model: str) -> str:
+    from vscd_model.build import model_dir
+
+    root = model_dir(model)
+    return json.dumps([[f.name, f.stat().st_size, f.stat().st_mtime_ns] for f in sorted(root.iterdir()) if f.is_file()])
+
+
+def candidates(conf: dict, recordings: dict[str, Path], cache: Path, progress: bool = True) -> list[Candidate]:
+    """Every keyframe region of both VSCDNet runs (cached under ``cache`` on the recordings, model and conf).
+    VSCDNet marks on a query frame both what appeared and where something disappeared; an appeared candidate
+    gets the mean probability of the auxiliary → query run over its region (high: the place of a disappeared
+    object, which the auxiliary recording still shows)."""
+    runs = {kind: roles for kind, roles in ROLES.items() if all(r in recordings for r in roles)}
+    key = hashlib.sha1(json.dumps([{r: fingerprint(p) for r, p in recordings.items()}, _model_key(conf["model"]),
+                                   conf, sorted(runs)], sort_keys=True).encode()).hexdigest()
+    try:
+        saved = json.loads(cache.read_text())
+        if saved["key"] == key:
+            return [Candidate(**c) for c in saved["candidates"]]
+    except CACHE_ERRORS:
+        pass
+    from vscd_model.build import load_model, mask_settings
+    from vscd_model.predict import predict_pair
+    from vscd_model.predictor import VSCDPredictor
+
+    net, info = load_model(conf["model"])
+    threshold, _ = mask_settings(info)
+    predictor = VSCDPredictor(net)
+    found = []
+    for kind, (ref, query) in runs.items():
+        pred = predict_pair(predictor, recordings[ref], recordings[query], conf["keyframes"], progress)
+        veto = (predict_pair(predictor, recordings[VETO[0]], recordings[VETO[1]], conf["keyframes"], progress).probs
+                if kind == "appeared" else [None] * len(pred.probs))
+        for frame, prob, against in zip(pred.query_frames, pred.probs, veto):
+            for box, area, score, pixels in regions(prob, threshold, conf["min_area"]):
+                found.append(Candidate(kind, query, int(frame), box, area, score,
+                                       None if against is None else float(against[pixels].mean())))
+    write_json(cache, {"key": key, "candidates": [asdict(c) for c in found]})
+    return found
+
+
+def group(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], features: dict[str, FeatureSet],
+          motion_conf: dict) -> list[Proposal]:
+    """Candidates linked across neighbouring keyframes into proposals (confirmed or rejected), ids assigned."""
+    parent = list(range(len(found)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for kind, rec in {(c.kind, c.recording) for c in found}:
+        members = [i for i, c in enumerate(found) if c.kind == kind and c.recording == rec]
+        keyframes = sorted({found[i].frame for i in members})
+        fs, motion = frames[rec], Motion(motion_conf, features[rec])
+        sx, sy = fs.size[0] / fs.source_size[0], fs.size[1] / fs.source_size[1]
+        for k, a in enumerate(keyframes):
+            for b in keyframes[k + 1:k + 1 + conf["link_gap"]]:
+                wa, wb = working_frame(fs, a), working_frame(fs, b)
+                for i in (i for i in members if found[i].frame == a):
+                    x0, y0, x1, y1 = found[i].box
+                    moved, _ = motion.move_box((x0 * sx, y0 * sy, x1 * sx, y1 * sy), wa, wb, fs.size)
+                    if moved is None:
+                        continue
+                    moved = (moved[0] / sx, moved[1] / sy, moved[2] / sx, moved[3] / sy)
+                    for j in (j for j in members if found[j].frame == b):
+                        if box_iou(moved, found[j].box) >= conf["link_iou"]:
+                            parent[root(j)] = root(i)
+    groups: dict[int, list[Candidate]] = {}
+    for i, c in enumerate(found):
+        c.group = root(i)
+        groups.setdefault(c.group, []).append(c)
+    proposals = []
+    for members in groups.values():
+        best = max(members, key=lambda c: c.area)
+        seen = sorted({c.frame for c in members})
+        score = max(c.score for c in members)
+        vetoes = [c.veto for c in members if c.veto is not None]
+        veto = float(np.mean(vetoes)) if vetoes else 0.0
+        confirmed = (len(seen) >= conf["confirm_frames"] or score >= conf["confirm_score"]) and veto < conf["veto"]
+        status = ("confirmed" if confirmed else
+                  f"rejected: the place of a disappeared object (auxiliary → query {veto:.2f})" if veto >= conf["veto"]
+                  else f"rejected: seen on {len(seen)} keyframe(s), best mean probability {score:.2f} < "
+                       f"{conf['confirm_score']}")
+        proposals.append(Proposal(best.kind, best.recording, seen, best, score, confirmed, status=status))
+    proposals.sort(key=lambda p: (not p.confirmed, p.kind, p.frames[0], p.best.box))
+    for n, p in enumerate(p for p in proposals if p.confirmed):
+        if n < conf["max_objects"]:
+            p.id = conf["first_id"] + n
+        else:
+            p.confirmed, p.status = False, f"rejected: more than {conf['max_objects']} proposals"
+    return proposals
+
+
+class ProposalSource(MaskSource):
+    """The objects of a prompts file plus the confirmed proposals, each propagated by the segmenter.
+
+    The prompts file wins: ``remove`` drops proposals by id; a prompted object with a proposal's id
+    adds its prompts to that proposal (a correction); a proposal whose box lies on a person's object of
+    the same recording (box IoU ≥ ``link_iou`` on the proposal's frame) is dropped for it."""
+
+    name = "prompt + proposal"
+
+    def __init__(self, conf: dict, propagate_conf: dict, prompts: Prompts, segmenter: str,
+                 recordings: dict[str, Path], features: dict[str, FeatureSet], work: Path, progress: bool = True):
+        self.conf, self.propagate_conf, self.prompts, self.segmenter = conf, propagate_conf, prompts, segmenter
+        self.recordings, self.features, self.work, self.progress = recordings, features, Path(work), progress
+        self.proposals: list[Proposal] = []
+        self.recomputed: list[int] = []
+
+    def _source(self, prompts: Prompts) -> PromptSource:
+        return PromptSource(self.propagate_conf, prompts, self.segmenter, self.features, self.work / "objects",
+                            self.progress)
+
+    def _on_a_persons_object(self, p: Proposal, frames: dict[str, FrameSet], tracks: list[ObjectTrack]) -> int | None:
+        fs = frames[p.recording]
+        w = working_frame(fs, p.best.frame)
+        sx, sy = fs.source_size[0] / fs.size[0], fs.source_size[1] / fs.size[1]
+        for t in tracks:
+            b = box_of(t.masks[w]) if t.recording == p.recording and w in t.masks else None
+            if b is not None and box_iou((b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy), p.best.box) >= \
+                    self.conf["link_iou"]:
+                return t.id
+        return None
+
+    def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
+        found = candidates(self.conf, self.recordings, self.work / "proposals" / "candidates.json", self.progress)
+        self.proposals = group(self.conf, found, frames, self.features, self.propagate_conf)
+        proposed = {p.id: p for p in self.proposals if p.confirmed}
+        corrections = {o.id: o for o in self.prompts.objects if o.id in proposed}
+        people = self._source(Prompts([o for o in self.prompts.objects if o.id not in proposed], self.prompts.remove))
+        tracks = people.tracks(frames)
+        objects = []
+        for pid, p in proposed.items():
+            owner = self._on_a_persons_object(p, frames, tracks)
+            if pid in self.prompts.remove:
+                p.status = "removed by the prompts file"
+            elif owner is not None:
+                p.status = f"dropped: a person's object is there (id {owner})"
+            else:
+                prompt = p.prompt()
+                if pid in corrections:
+                    prompt = ObjectPrompt(pid, p.kind, p.recording, prompt.prompts + corrections[pid].prompts,
+                                          prompt.label)
+                    p.status = "confirmed, corrected by the prompts file"
+                objects.append(prompt)
+        machine = self._source(Prompts(objects))
+        proposed_tracks = self._merged(machine.tracks(frames), proposed, frames)
+        for t in proposed_tracks:
+            t.source = "proposal (vscdnet)" + (", corrected by a prompt" if t.id in corrections else "")
+        self.recomputed = people.recomputed + machine.recomputed
+        return tracks + proposed_tracks
+
+    def _merged(self, tracks: list[ObjectTrack], proposed: dict[int, Proposal],
+                frames: dict[str, FrameSet]) -> list[ObjectTrack]:
+        """Tracks of one object proposed twice merged (mean mask IoU ≥ ``merge_iou`` on their common frames);
+        rejected candidates lying on a track count as its sightings; objects seen on fewer than
+        ``confirm_frames`` keyframes in all are rejected."""
+        kept: list[ObjectTrack] = []
+        for t in sorted(tracks, key=lambda t: -len(t.masks)):
+            same = next((k for k in kept if k.kind == t.kind and k.recording == t.recording
+                         and _overlap(k, t) >= self.conf["merge_iou"]), None)
+            if same is None:
+                kept.append(t)
+                continue
+            for f, mask in t.masks.items():
+                if f not in same.masks:
+                    same.masks[f], same.scores[f] = mask, t.scores[f]
+            proposed[same.id].frames = sorted(set(proposed[same.id].frames) | set(proposed[t.id].frames))
+            proposed[t.id].status = f"merged into {same.id} (the same object)"
+        for p in (p for p in self.proposals if not p.confirmed):
+            owner = self._on_a_persons_object(p, frames, kept)  # here: on a proposed object
+            if owner is not None:
+                proposed[owner].frames = sorted(set(proposed[owner].frames) | set(p.frames))
+                p.status = f"a sighting of {owner}"
+        out = []
+        for t in sorted(kept, key=lambda t: t.id):
+            p = proposed[t.id]
+            if len(p.frames) >= self.conf["confirm_frames"] or "corrected" in p.status:
+                out.append(t)
+            else:
+                p.confirmed, p.status = False, f"rejected: seen on {len(p.frames)} keyframe(s) only"
+        return out
+
+    def record(self) -> dict:
+        """What labels.json says of the discovery: the method and every candidate group with its status."""
+        return {"method": "vscdnet", "model": str(self.conf["model"]),
+                "candidates": [p.record() for p in self.proposals]}
