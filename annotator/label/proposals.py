@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -67,14 +67,18 @@ class Proposal:
     kind: str
     recording: str
     frames: list[int]
-    best: Candidate  # the largest sighting: where the object is prompted
+    best: Candidate  # the largest sighting: where the object is shown to the reviewer
     score: float  # the best sighting's mean probability
     confirmed: bool
     id: int | None = None
     status: str = ""  # confirmed | rejected: why | removed by the prompts file | a person's object there
+    sightings: list[Candidate] = field(default_factory=list)  # the largest one per keyframe: the object's prompts
 
     def prompt(self) -> ObjectPrompt:
-        return ObjectPrompt(self.id, self.kind, self.recording, (FramePrompt(self.best.frame, self.best.box),),
+        """A box on every keyframe it was seen on: propagation restarts from each, so the track covers the
+        frames between sightings even where it would lose the object on the way."""
+        return ObjectPrompt(self.id, self.kind, self.recording,
+                            tuple(FramePrompt(c.frame, c.box) for c in self.sightings or [self.best]),
                             label=f"proposed {self.kind}")
 
     def record(self) -> dict:
@@ -142,8 +146,9 @@ def candidates(conf: dict, recordings: dict[str, Path], cache: Path, progress: b
     found = []
     for kind, (ref, query) in runs.items():
         pred = predict_pair(predictor, recordings[ref], recordings[query], conf["keyframes"], progress)
+        vetoing = kind == "appeared" and fingerprint(recordings[VETO[0]]) != fingerprint(recordings[ref])
         veto = (predict_pair(predictor, recordings[VETO[0]], recordings[VETO[1]], conf["keyframes"], progress).probs
-                if kind == "appeared" else [None] * len(pred.probs))
+                if vetoing else [None] * len(pred.probs))  # an auxiliary that is the reference vetoes everything
         for frame, prob, against in zip(pred.query_frames, pred.probs, veto):
             for box, area, score, pixels in regions(prob, threshold, conf["min_area"]):
                 found.append(Candidate(kind, query, int(frame), box, area, score,
@@ -196,7 +201,9 @@ def group(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], featu
                   f"rejected: the place of a disappeared object (auxiliary → query {veto:.2f})" if veto >= conf["veto"]
                   else f"rejected: seen on {len(seen)} keyframe(s), best mean probability {score:.2f} < "
                        f"{conf['confirm_score']}")
-        proposals.append(Proposal(best.kind, best.recording, seen, best, score, confirmed, status=status))
+        sightings = [max((c for c in members if c.frame == f), key=lambda c: c.area) for f in seen]
+        proposals.append(Proposal(best.kind, best.recording, seen, best, score, confirmed, status=status,
+                                  sightings=sightings))
     proposals.sort(key=lambda p: (not p.confirmed, p.kind, p.frames[0], p.best.box))
     for n, p in enumerate(p for p in proposals if p.confirmed):
         if n < conf["max_objects"]:
