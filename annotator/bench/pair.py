@@ -1,6 +1,7 @@
 """``annotate bench pair``: query frames per second of the labelling job, per stage and end to end,
-and its peak memory, on a generated triple (oracle prompts: one box per changed object). The job
-runs cold (fresh caches) in a child process, so its peak memory is its own."""
+and its peak memory, on a generated triple (oracle prompts: one box per changed object; or, with
+``proposals``, the automatic mode: no prompts). The job runs cold (fresh caches) in a child process,
+so its peak memory is its own."""
 
 from __future__ import annotations
 
@@ -19,8 +20,8 @@ def _run(args: dict) -> dict:
     from pipelines.pair import pipeline
 
     pair = Path(args["pair"])
-    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=pair / "prompts.json", warp=args["warp"],
-                                                proposals=args["proposals"])
+    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=None if args["proposals"] else pair / "prompts.json",
+                                                warp=args["warp"], proposals=args["proposals"])  # auto: no prompts
     t0 = time.perf_counter()
     result = pipeline.main(pipeline.confs["default"], inputs, Path(args["out"]), progress=False)
     return {"seconds": result.summary["seconds"], "total_s": round(time.perf_counter() - t0, 2),
@@ -46,7 +47,7 @@ def main(frames: int, size: list[int], changes: int, seed: int, warp: str, work:
 
 def table(res: dict) -> str:
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in res["seconds"].items())
-    proposals = ", with proposals" if res["proposals"] else ""
+    proposals = ", proposals only (no prompts)" if res["proposals"] else ", oracle prompts"
     return (f"{res['frames']} query frames at {res['size'][0]}x{res['size'][1]}, {res['objects']} objects, warp "
             f"{res['warp']}{proposals}: {res['total_s']:.1f} s = {res['query_fps']:.2f} query frames/s ({stages}); "
             f"peak memory {res['peak_rss_mb'] / 1024:.2f} GB")

@@ -111,7 +111,7 @@ def add_commands(sub, evaluate, bench) -> None:
     b.add_argument("--size", type=opt.size, default=[640, 480])
     b.add_argument("--changes", type=opt.integer(0, 200), default=10, help="changed objects")
     b.add_argument("--warp", choices=WARPS, default="homography")
-    b.add_argument("--proposals", action="store_true", help="also propose objects (oracle prompts stay)")
+    b.add_argument("--proposals", action="store_true", help="the automatic mode: no prompts, the proposals only")
     opt.add_seed(b)
     b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")
     b.set_defaults(func=cmd_bench_pair)
