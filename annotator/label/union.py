@@ -135,18 +135,21 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
             rec = {"frame": frame, "objects": {}, "flags": []}
             if frame in inputs.no_change_frames:
                 rec["flags"].append("marked no change")
-            for t in inputs.tracks:
-                if t.kind != "appeared" or q not in t.masks or frame in inputs.no_change_frames:
+            # in the tracks' order: where two overlap the first keeps the pixels (a person's objects come first)
+            for t in ([] if frame in inputs.no_change_frames else inputs.tracks):
+                if t.kind == "appeared":
+                    if q not in t.masks:
+                        continue
+                    flags = (["low predicted IoU"] if t.scores[q] < conf["low_iou"] else []) + \
+                        (["cut by the border"] if touches_border(t.masks[q]) else [])
+                    ids[t.masks[q] & (ids == 0)] = t.id
+                    rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
+                                            "sources": [{"frame": frame, "mode": "segmented in the query",
+                                                         "predicted_iou": round(t.scores[q], 3)}]}
                     continue
-                flags = (["low predicted IoU"] if t.scores[q] < conf["low_iou"] else []) + \
-                    (["cut by the border"] if touches_border(t.masks[q]) else [])
-                ids[t.masks[q] & (ids == 0)] = t.id
-                rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
-                                        "sources": [{"frame": frame, "mode": "segmented in the query",
-                                                     "predicted_iou": round(t.scores[q], 3)}]}
-            for oid, warp in disappeared.items():
+                oid, warp = t.id, disappeared[t.id]
                 target = warp.track.recording
-                if frame in inputs.no_change_frames or target not in m.matches:
+                if target not in m.matches:
                     continue
                 frame_match = m.matches[target][q]
                 if frame_match.flagged and not conf["weak_matches"]:
