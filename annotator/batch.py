@@ -140,14 +140,14 @@ def pair(jobs: dict, out: Path, workers: int, progress: bool = True) -> list[Out
     return [outcomes[name] for name in jobs]
 
 
-def _predict_pair(conf: dict, ref: str, query: str, out: str, model: str, all_frames: bool) -> dict:
+def _predict_pair(conf: dict, ref: str, query: str, out: str, model: str) -> dict:
     from vscd_model import predict
 
-    res = predict.main(conf, Path(ref), Path(query), Path(out), model, all_frames=all_frames, progress=False)
+    res = predict.main(conf, Path(ref), Path(query), Path(out), model, progress=False)
     return {"frames": len(res["frames"]), "frames_with_change": sum(f["changed_share"] > 0 for f in res["frames"])}
 
 
-def predict(conf: dict, labelled: dict[str, Path], pred: Path, model: str, workers: int, all_frames: bool = False,
+def predict(conf: dict, labelled: dict[str, Path], pred: Path, model: str, workers: int,
             progress: bool = True) -> list[Outcome]:
     """VSCDNet's predictions for every labelled pair (``labelled``: name → its labels/ folder) into ``pred/<name>``,
     from the reference and query recorded in its labels.json."""
@@ -160,16 +160,16 @@ def predict(conf: dict, labelled: dict[str, Path], pred: Path, model: str, worke
             raise InputError(f"{labels}: labelled without a reference recording; VSCDNet needs one (rerun the pair "
                              "with --ref, or leave it out of the set)")
         tasks.append(Task(name, _predict_pair, {"conf": conf, "ref": meta["reference"], "query": meta["query"],
-                                                "out": str(pred / name), "model": str(model),
-                                                "all_frames": all_frames}))
+                                                "out": str(pred / name), "model": str(model)}))
     return run(tasks, workers, "predict pairs", progress)
 
 
 def _synth_pair(conf: dict, out: str, seed: int, index: int, force: bool) -> dict:
+    from annotator.io.pairs import read_meta
     from annotator.synth import generate
 
     final = generate.generate_one(conf, Path(out), seed, index, force)
-    return {"pair": str(final), "changes": generate.read_changes(final)}
+    return {"pair": str(final), "changes": read_meta(final)["changes"]}
 
 
 def synth(conf: dict, out: Path, pairs: int, seed: int, workers: int, force: bool = False,

@@ -161,12 +161,12 @@ def score_pair(labels_dir: Path, pred_dir: Path, resolution: int | None = PAPER_
 
 def _biased(labels: LabelSet, pred_dir: Path) -> str | None:
     """Why the score is biased toward the model, when the labels were made with its own proposals."""
-    proposals = labels.index.get("proposals") or {}
-    if proposals.get("method") != "vscdnet" or not (pred_dir / "predictions.json").is_file():
+    if not (pred_dir / "predictions.json").is_file():
         return None
-    used = [c for c in proposals.get("candidates", []) if c.get("status", "").startswith("confirmed")]
-    return (f"the labels hold {len(used)} object(s) proposed by VSCDNet ({proposals.get('model')}); scoring VSCDNet "
-            "against them is biased toward the model") if used else None
+    used = [o for o in labels.index.get("objects", {}).values() if o.get("source", "").startswith("proposal (vscdnet")]
+    model = (labels.index.get("proposals") or {}).get("model")
+    return (f"the labels hold {len(used)} object(s) proposed by VSCDNet ({model}); scoring VSCDNet against them is "
+            "biased toward the model") if used else None
 
 
 def _pair_meta(labels_dir: Path, labels: LabelSet) -> dict:

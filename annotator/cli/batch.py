@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 
 from annotator.cli import options as opt
-from annotator.errors import InputError
+from annotator.errors import CACHE_ERRORS, InputError
 
 FIELDS = {"name", "ref", "query", "aux", "prompts", "warp", "segmenter", "intrinsics", "stride", "keyframes",
           "proposals"}
@@ -122,14 +122,14 @@ def _labelled_pairs(root: Path) -> tuple[dict[str, Path], list[str]]:
         raise InputError(f"{root}: no labelled pairs (<pair>/labels/labels.json); run 'annotate batch pair' first")
     try:  # the pairs of the last 'batch pair' run, also those that failed before writing anything
         listed = [p["name"] for p in json.loads((root / "batch.json").read_text())["pairs"]]
-    except (OSError, ValueError, KeyError, TypeError):
+    except CACHE_ERRORS:
         listed = []
     return found, sorted(({p.name for p in folders} | set(listed)) - set(found))
 
 
 def cmd_batch_score(args) -> int:
     from annotator import batch, score
-    from vscd_model import predict
+    from annotator.cli.model import predict_conf
     from vscd_model.build import require_model_folder
 
     require_model_folder(args.model)
@@ -139,7 +139,7 @@ def cmd_batch_score(args) -> int:
     if args.out:
         opt.check_output(args.out, [args.labels])
     batch.start_ray(args.address)
-    conf = dict(predict.confs["default"], keyframes=args.keyframes, threshold=None, min_area=None)
+    conf = predict_conf(args)
     with tempfile.TemporaryDirectory() as tmp:
         pred = args.out or Path(tmp)
         outcomes = batch.predict(conf, labelled, pred, args.model, args.workers, progress=not args.quiet)

@@ -11,7 +11,8 @@ from annotator.cli import options as opt
 from annotator.errors import InputError
 
 
-def _predict_conf(args) -> dict:
+def predict_conf(args) -> dict:
+    """The prediction settings of ``--keyframes`` (and ``--threshold`` / ``--min-area`` where the command has them)."""
     from vscd_model import predict
 
     return dict(predict.confs["default"], keyframes=args.keyframes, threshold=getattr(args, "threshold", None),
@@ -24,7 +25,7 @@ def cmd_predict(args) -> None:
 
     require_model_folder(args.model)
     opt.check_output(args.out, [args.ref, args.query], kind="predict", force=args.force)
-    res = predict.main(_predict_conf(args), args.ref, args.query, args.out, args.model, all_frames=args.all_frames,
+    res = predict.main(predict_conf(args), args.ref, args.query, args.out, args.model, all_frames=args.all_frames,
                        progress=not args.quiet, force=args.force)
     frames = res["frames"]
     changed = sum(f["changed_share"] > 0 for f in frames)
@@ -58,7 +59,7 @@ def cmd_score(args) -> None:
             from vscd_model import predict
 
             pred = args.out or Path(tmp) / "pred"
-            predict.main(_predict_conf(args), args.ref, args.query, pred, args.model, progress=not args.quiet,
+            predict.main(predict_conf(args), args.ref, args.query, pred, args.model, progress=not args.quiet,
                          force=args.force)
         result = score.main(args.labels, pred, resolution=args.resolution or None, flag_threshold=args.flag_threshold)
     if not args.json:

@@ -101,11 +101,11 @@ def object_match(pairs_iou: dict, visible: set[int], labelled: set[int]) -> tupl
 MODES = ("oracle", "auto", "auto+fix")
 
 
-def _fixes(pair: Path, meta: dict, row: dict) -> Prompts:
+def _fixes(oracle: Prompts, row: dict) -> Prompts:
     """What a reviewer adds to an automatic run: one oracle box for each object it missed, and the removal of
     each object it invented."""
-    oracle = {o.id: o for o in oracle_prompts(pair, meta).objects}
-    return Prompts([oracle[g] for g in row["missed"] if g in oracle], remove=set(row["false_objects"]))
+    boxes = {o.id: o for o in oracle.objects}
+    return Prompts([boxes[g] for g in row["missed"] if g in boxes], remove=set(row["false_objects"]))
 
 
 def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "bundled",
@@ -121,7 +121,8 @@ def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "
         meta = read_meta(pair)
         out = Path(work) / pair.name
         prompts_path = out / "prompts.json"
-        prompts = oracle_prompts(pair, meta) if mode == "oracle" else Prompts()
+        oracle = oracle_prompts(pair, meta)  # reads every instance map of two recordings: once a pair
+        prompts = oracle if mode == "oracle" else Prompts()
         write_json(prompts_path, dump(prompts))
         inputs = pipeline.Inputs.for_generated_pair(pair, prompts=prompts_path, segmenter=segmenter, warp=warp,
                                                     proposals=mode != "oracle")
@@ -129,14 +130,14 @@ def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "
         row = score_pair(pair, out / "labels", result.tracks)
         row["prompts"] = len(prompts.objects)
         if mode == "auto+fix":
-            fixes = _fixes(pair, meta, row)
+            fixes = _fixes(oracle, row)
             write_json(prompts_path, dump(fixes))
             result = pipeline.main(pipeline.confs["default"], inputs, out, progress=False)
             before = {k: row[k] for k in ("f1", "object_recall", "object_precision")}
             row = score_pair(pair, out / "labels", result.tracks)
             row.update(prompts=len(fixes.objects) + len(fixes.remove), boxes_added=len(fixes.objects),
                        removed=len(fixes.remove), before_fixes=before)
-        row["oracle_prompts"] = len(oracle_prompts(pair, meta).objects) if mode != "oracle" else row["prompts"]
+        row["oracle_prompts"] = len(oracle.objects)
         row["frames_flagged"] = result.summary["frames_flagged"]
         row["proposals"] = result.summary["proposals"]
         rows.append(row)

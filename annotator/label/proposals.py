@@ -57,7 +57,6 @@ class Candidate:
     area: float  # share of the frame
     score: float  # mean change probability inside the region
     veto: float | None = None  # appeared: mean probability of the auxiliary → query run there (a disappeared place)
-    group: int = -1
 
 
 @dataclass
@@ -187,8 +186,7 @@ def group(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], featu
                             parent[root(j)] = root(i)
     groups: dict[int, list[Candidate]] = {}
     for i, c in enumerate(found):
-        c.group = root(i)
-        groups.setdefault(c.group, []).append(c)
+        groups.setdefault(root(i), []).append(c)
     proposals = []
     for members in groups.values():
         best = max(members, key=lambda c: c.area)
@@ -233,7 +231,8 @@ class ProposalSource(MaskSource):
         return PromptSource(self.propagate_conf, prompts, self.segmenter, self.features, self.work / "objects",
                             self.progress)
 
-    def _on_a_persons_object(self, p: Proposal, frames: dict[str, FrameSet], tracks: list[ObjectTrack]) -> int | None:
+    def _lying_on(self, p: Proposal, frames: dict[str, FrameSet], tracks: list[ObjectTrack]) -> int | None:
+        """The id of the first of ``tracks`` whose mask's box on the proposal's frame overlaps its box."""
         fs = frames[p.recording]
         w = working_frame(fs, p.best.frame)
         sx, sy = fs.source_size[0] / fs.size[0], fs.source_size[1] / fs.size[1]
@@ -253,7 +252,7 @@ class ProposalSource(MaskSource):
         tracks = people.tracks(frames)
         objects = []
         for pid, p in proposed.items():
-            owner = self._on_a_persons_object(p, frames, tracks)
+            owner = self._lying_on(p, frames, tracks)  # a person's object
             if pid in self.prompts.remove:
                 p.status = "removed by the prompts file"
             elif owner is not None:
@@ -290,7 +289,7 @@ class ProposalSource(MaskSource):
             proposed[same.id].frames = sorted(set(proposed[same.id].frames) | set(proposed[t.id].frames))
             proposed[t.id].status = f"merged into {same.id} (the same object)"
         for p in (p for p in self.proposals if not p.confirmed):
-            owner = self._on_a_persons_object(p, frames, kept)  # here: on a proposed object
+            owner = self._lying_on(p, frames, kept)  # a proposed object
             if owner is not None:
                 proposed[owner].frames = sorted(set(proposed[owner].frames) | set(p.frames))
                 p.status = f"a sighting of {owner}"

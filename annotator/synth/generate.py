@@ -246,11 +246,6 @@ def generate_one(conf: dict, out_dir: Path, seed: int, index: int, force: bool =
     return final
 
 
-def read_changes(pair: Path) -> dict:
-    """A generated pair's change counts (total, appeared, disappeared, ...) from its meta.json."""
-    return json.loads((Path(pair) / "meta.json").read_text())["changes"]
-
-
 def main(conf: dict, out_dir: Path, pairs: int = 1, seed: int = 0, progress: bool = True,
          force: bool = False) -> list[Path]:
     """Generate ``pairs`` pair folders ``out_dir/pair_0000 ...``; existing complete pairs made
