@@ -20,6 +20,7 @@ from tqdm import tqdm
 from annotator.errors import CACHE_ERRORS, InputError, warn
 from annotator.io.atomic import atomic_dir, write_image, write_json
 from annotator.io.recording import open_recording
+from annotator.threads import thread_map
 
 INGEST_VERSION = 1
 
@@ -137,11 +138,15 @@ def main(conf: dict, recording: str | Path, out_dir: str | Path, name: str | Non
     size = working_size(rec.size, conf.get("max_side"))
     with atomic_dir(root, "ingest", force) as tmp:
         bar = tqdm(total=len(indices), desc=f"decode {name}", unit="frame", disable=not progress, leave=False)
-        written = []
-        for idx, frame in rec.frames(indices):
+        def store(numbered: tuple[int, tuple[int, np.ndarray]]) -> int:
+            i, (idx, frame) = numbered
             if size != rec.size:
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-            write_image(tmp / f"{len(written):06d}.png", frame, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            write_image(tmp / f"{i:06d}.png", frame, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            return idx
+
+        written = []
+        for idx in thread_map(store, enumerate(rec.frames(indices))):  # decoding here, resizing and PNG in threads
             written.append(idx)
             bar.update()
         bar.close()

@@ -15,14 +15,13 @@ reference pixel x + flow.
 from __future__ import annotations
 
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import lru_cache
 
 import cv2
 import numpy as np
 import torch
 
+from annotator.threads import thread_map
 from annotator.warps.homography import estimate, warp_points
 
 confs = {
@@ -39,11 +38,6 @@ class PreparedFrame:
     keypoints: np.ndarray          # (N, 2) float32 pixels
     descriptors: np.ndarray | None  # (N, 32) uint8 ORB, None without keypoints
     grey: np.ndarray               # (flow_size, flow_size) uint8, DIS's input
-
-
-@lru_cache(maxsize=None)
-def _pool(workers: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(workers, thread_name_prefix="flow-prior")
 
 
 class FlowPrior:
@@ -68,8 +62,7 @@ class FlowPrior:
         return self
 
     def _map(self, fn, items: list) -> list:
-        workers = self.conf["workers"]
-        return list(_pool(workers).map(fn, items)) if workers > 1 and len(items) > 1 else [fn(i) for i in items]
+        return list(thread_map(fn, items, self.conf["workers"] if len(items) > 1 else 1))
 
     def _tools(self) -> threading.local:
         """This thread's ORB detector, matcher and DIS (OpenCV objects are not shared across threads)."""

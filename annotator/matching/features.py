@@ -16,6 +16,7 @@ from tqdm import tqdm
 from annotator.errors import CACHE_ERRORS, warn
 from annotator.ingest import FrameSet
 from annotator.io.atomic import atomic_dir, write_json
+from annotator.threads import thread_map
 
 confs = {
     "rootsift": {"max_keypoints": 2048, "contrast_threshold": 0.02, "root": True},
@@ -72,8 +73,8 @@ def main(conf: dict, frames: FrameSet, out_dir: Path, progress: bool = True) -> 
         except CACHE_ERRORS:
             warn(f"{root}: corrupt feature cache; extracting again")
     kps, descs, offsets = [], [], [0]
-    for i in tqdm(range(len(frames)), desc=f"features {frames.name}", disable=not progress, leave=False):
-        k, d = extract(conf, frames.image(i))
+    extracted = thread_map(lambda i: extract(conf, frames.image(i)), range(len(frames)))
+    for k, d in tqdm(extracted, total=len(frames), desc=f"features {frames.name}", disable=not progress, leave=False):
         kps.append(k)
         descs.append(d.astype(np.float16))
         offsets.append(offsets[-1] + len(k))

@@ -12,7 +12,6 @@ tensors are missing or wrong with a message listing what was expected and what w
 
 from __future__ import annotations
 
-import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 
 from annotator.errors import InputError
 from annotator.segment.transforms import ResizeLongestSide, Stretch
+from annotator.threads import default_workers
 
 BUNDLED_DIR = Path(__file__).parent / "bundled"
 LOW_RES = 256
@@ -71,14 +71,17 @@ class Embedding:
     extra: dict = field(default_factory=dict)
 
 
-def _session(path: Path, graph: bytes | None = None):
-    """A CPU session of ``path`` (or of ``graph``, a model made from it); OMP_NUM_THREADS, where set (e.g. by Ray
-    for a task), caps its threads like torch's."""
+def session(path: Path, graph: bytes | None = None, threads: int | None = None):
+    """A CPU session of ``path`` (or of ``graph``, a model made from it) with ``threads`` intra-op threads;
+    by default OMP_NUM_THREADS where set (e.g. by Ray for a task), like torch, else all cores."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
-    threads = os.environ.get("OMP_NUM_THREADS", "")
-    options.intra_op_num_threads = int(threads) if threads.isdigit() else 0
+    options.intra_op_num_threads = default_workers() if threads is None else threads
+    # Idle threads sleep instead of spinning: the encoder's and the decoder's pools (and OpenCV's) take turns on
+    # the same cores, and spinning pools starve each other (measured: embedding 72 -> 31 ms, decoding 65 -> 27 ms
+    # per call when the two sessions alternate on 2 cores, as propagation does).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(graph if graph is not None else str(path), options,
                                     providers=["CPUExecutionProvider"])
@@ -101,7 +104,7 @@ def _low_res_decoder(path: Path, full):
         return full, False
     if {i.name for i in cut.graph.input} != set(inputs):
         return full, False
-    return _session(path, cut.SerializeToString()), True
+    return session(path, cut.SerializeToString()), True
 
 
 def _signature(sess) -> tuple[dict[str, tuple], dict[str, tuple]]:
@@ -254,7 +257,7 @@ def load_segmenter(model: str | Path = "bundled") -> OnnxSegmenter:
     """Open an encoder/decoder pair; ``"bundled"`` is the model shipped with the package."""
     path = BUNDLED_DIR if str(model) == "bundled" else Path(model)
     enc_path, dec_path = _model_files(path)
-    encoder, decoder = _session(enc_path), _session(dec_path)
+    encoder, decoder = session(enc_path), session(dec_path)
     ins, outs = _signature(decoder)
     found = f"found inputs {sorted(ins)}, outputs {sorted(outs)}"
     if SAM1_DECODER_INPUTS <= set(ins) and SAM1_DECODER_OUTPUTS <= set(outs):

@@ -18,6 +18,7 @@ from torch import nn
 from annotator.errors import InputError
 from annotator.io.atomic import atomic_file
 from annotator.segment.export import SEMANTIC_OUTPUT  # the 128 stride-16 channels, exported by name
+from annotator.segment.onnx_models import session
 
 
 
@@ -45,18 +46,11 @@ class SegmenterEncoder(nn.Module):
 
     def __init__(self, onnx_path: Path, input_size: int = 256, scale: int = 2, threads: int = 2, batch: int = 8):
         super().__init__()
-        import onnxruntime as ort
-
         if 16 % scale:
             raise ValueError(f"scale must divide 16, got {scale}")
         self.input_size, self.scale, self.batch = input_size, scale, batch
         self.stride, self.embed_dim = 16 // scale, 128
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
-        except Exception as e:
-            raise InputError(f"{onnx_path}: not a loadable ONNX encoder ({str(e).splitlines()[0][:160]})") from None
+        self.session = session(Path(onnx_path), threads=threads)
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         fits = (len(inputs) == 1 and len(inputs[0].shape) == 4 and inputs[0].shape[1] == 3
                 and len(outputs) == 1 and len(outputs[0].shape) == 4 and outputs[0].shape[1] == self.embed_dim)
