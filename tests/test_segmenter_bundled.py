@@ -63,7 +63,7 @@ def test_the_cut_decoder_gives_the_masks_of_the_whole_graph():
 
     from annotator.io.recording import open_recording
 
-    p = Predictor("bundled")
+    p = Predictor("bundled", restrict=False)  # the model's own masks, as the whole graph gives them
     assert p.model.cut
     example = Path(__file__).parent.parent / "examples" / "pair_0000" / "query.mp4"
     (_, image), = open_recording(example).frames([20])

@@ -17,7 +17,7 @@ def cmd_pair(args) -> None:
         raise InputError(f"{args.segmenter}: no such segmenter; pass 'bundled' or your ONNX export's folder or file")
     sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
     inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.warp, args.intrinsics,
-                             sampling, proposals=not args.no_proposals)
+                             sampling, proposals=not args.no_proposals, restrict_masks=not args.unrestricted_masks)
     result = pipeline.main(pipeline.confs["default"], inputs, args.out, progress=not args.quiet, force=args.force,
                            verbose=args.verbose)
     print(pipeline.table(result.summary))
@@ -83,6 +83,9 @@ def add_commands(sub, evaluate, bench) -> None:
     g.add_argument("--keyframes", type=opt.COUNT, metavar="T", help="label T query keyframes: linspace(0, L-1, T)")
     p.add_argument("--no-proposals", action="store_true",
                    help="label only the prompted objects (default: also propose the changed objects with VSCDNet)")
+    p.add_argument("--unrestricted-masks", action="store_true",
+                   help="keep the segmenter's masks as predicted (default: a box prompt's mask is cut to the box "
+                        "+ 5 %%, a click prompt's to the regions holding a positive click)")
     p.add_argument("--spawn", action="store_true", help="open the review in the Rerun viewer when done")
     opt.add_force(p)
     p.set_defaults(func=cmd_pair)

@@ -24,11 +24,11 @@ def cmd_eval_segmenter(args) -> None:
 
     if args.overlays:
         opt.check_output(args.overlays, [args.real, args.real_images])
-    result = evaluate.evaluate_synthetic(args.model, args.seed, args.pairs, args.preset, progress=not args.quiet)
+    result = evaluate.evaluate_synthetic(args.model, args.seed, args.pairs, args.preset, progress=not args.quiet,
+                                         distractors=args.distractors)
     if args.real:
-        real = evaluate.evaluate_real(args.model, args.real / "objects.json", args.real_images or args.real.parent /
-                                      "obchange", args.overlays)
-        result.update(real_box_iou_mean=real["box_iou_mean"], real_objects=real["objects"])
+        result["real"] = evaluate.evaluate_real(args.model, args.real / "objects.json", args.real_images or
+                                                args.real.parent / "obchange", args.overlays, args.distractors)
     if not args.json:
         print(evaluate.table(result, args.preset, args.seed, args.pairs))
     print(json.dumps(result))
@@ -51,5 +51,8 @@ def add_commands(train, evaluate) -> None:
                    help="folder with objects.json + masks, e.g. ../shared/data/real/obchange_masks")
     e.add_argument("--real-images", type=Path, help="root of the real images (default: REAL/../obchange)")
     e.add_argument("--overlays", type=Path, help="save real-image overlays here")
+    e.add_argument("--distractors", action="store_true",
+                   help="copy each object to the frame's far corner first (a same-coloured distractor away from "
+                        "the prompt: measures masks leaking off the prompted object)")
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_segmenter)

@@ -4,6 +4,12 @@ Protocol per visible object (as a person labels): a tight box (single-mask outpu
 the deepest interior point (multimask, best by predicted IoU); three clicks: that click plus two
 corrective clicks at the centre of the largest error region, each round fed the previous
 low-res mask (SAM's interactive protocol). Optionally the same box protocol on real masks.
+
+The model runs raw; the figures are given after the predictor's post-processing (what users get,
+``annotator.segment.prompt_region``) and, for the box, also raw, with the share of the raw mask
+outside the box (+5 %): the leak the post-processing hides and training must remove. With
+``distractors``, each object is first copied (its own pixels) to the far corner of the frame — a
+same-coloured thing away from the prompt, the reproduction of the real-desk leak.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from tqdm import tqdm
 from annotator.errors import InputError
 from annotator.io.atomic import write_image
 from annotator.metrics import iou
-from annotator.segment import data
+from annotator.segment import data, prompt_region
 from annotator.segment.onnx_models import BUNDLED_DIR
 from annotator.segment.predictor import Predictor
 from annotator.synth import splits
@@ -34,23 +40,42 @@ def _check_held_out(model: str, seed: int, pairs: int) -> None:
                           json.loads(card.read_text()))
 
 
+def with_distractor(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``rgb`` with a copy of the masked object's pixels moved to the frame corner farthest from it
+    (clipped to the frame); the object's own pixels are untouched, so its mask stays the truth."""
+    h, w = mask.shape
+    x0, y0, x1, y1 = data.bbox(mask).astype(int)
+    corners = [(0, 0), (w - 1 - (x1 - x0), 0), (0, h - 1 - (y1 - y0)), (w - 1 - (x1 - x0), h - 1 - (y1 - y0))]
+    dx, dy = max(((cx - x0, cy - y0) for cx, cy in corners), key=lambda d: d[0] ** 2 + d[1] ** 2)
+    ys, xs = np.nonzero(mask)
+    ty, tx = ys + dy, xs + dx
+    ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
+    ok &= ~mask[np.clip(ty, 0, h - 1), np.clip(tx, 0, w - 1)]  # never over the object itself
+    out = rgb.copy()
+    out[ty[ok], tx[ok]] = rgb[ys[ok], xs[ok]]
+    return out
+
+
 def evaluate_object(predictor: Predictor, gt: np.ndarray) -> tuple[dict[str, float], list[float]]:
-    """IoU of the three prompt protocols for one object of the current image, and the seconds
-    each predict call took."""
+    """For one object of the current image (``predictor`` raw, ``restrict=False``): IoU of the three
+    prompt protocols after post-processing, the raw box IoU and the raw box mask's share outside the
+    box; and the seconds each predict call took."""
     seconds = []
 
-    def predict(**kw):
+    def predict(points=None, labels=None, box=None, **kw):
         t = time.perf_counter()
-        res = predictor.predict(**kw)
+        res = predictor.predict(point_coords=points, point_labels=labels, box=box, **kw)
         seconds.append(time.perf_counter() - t)
-        return res
+        return res, [prompt_region.restrict(m, box, points, labels) for m in res.masks]
 
     box = data.bbox(gt)
-    out = {"box": iou(predict(box=box, multimask_output=False).masks[0], gt)}
+    raw, (cut,) = predict(box=box, multimask_output=False)
+    out = {"box": iou(cut, gt), "box_raw": iou(raw.masks[0], gt),
+           "outside_box": prompt_region.outside_box_share(raw.masks[0], box)}
     clicks = [data.central_click(gt)]
     labels = [1]
-    first = predict(point_coords=np.array(clicks), point_labels=np.array(labels))
-    pred, low = first.masks[first.best], first.low_res[first.best]
+    first, masks = predict(np.array(clicks), np.array(labels))
+    pred, low = masks[first.best], first.low_res[first.best]
     out["click1"] = iou(pred, gt)
     for _ in range(2):
         corr = data.corrective_click(pred, gt)
@@ -58,47 +83,51 @@ def evaluate_object(predictor: Predictor, gt: np.ndarray) -> tuple[dict[str, flo
             break
         clicks.append(corr[0])
         labels.append(corr[1])
-        nxt = predict(point_coords=np.array(clicks), point_labels=np.array(labels), mask_input=low,
-                      multimask_output=False)
-        pred, low = nxt.masks[0], nxt.low_res[0]
+        nxt, (pred,) = predict(np.array(clicks), np.array(labels), mask_input=low, multimask_output=False)
+        low = nxt.low_res[0]
     out["click3"] = iou(pred, gt)
     return out, seconds
 
 
+def _summary(scores: dict[str, list[float]]) -> dict:
+    out = {f"{k}_iou": round(float(np.mean(scores[k])), 4) for k in ("box", "box_raw", "click1", "click3")}
+    leak = np.array(scores["outside_box"])
+    out.update(outside_box_mean=round(float(leak.mean()), 4), outside_box_worst=round(float(leak.max()), 4))
+    return out
+
+
 def evaluate_synthetic(model: str, seed: int, pairs: int, preset: str, per_recording: int = 4,
-                       progress: bool = True) -> dict:
+                       progress: bool = True, distractors: bool = False) -> dict:
     _check_held_out(model, seed, pairs)
-    predictor = Predictor(model)
+    predictor = Predictor(model, restrict=False)
     frames = data.render_frames(seed, pairs, preset, per_recording, progress)
-    scores = {"box": [], "click1": [], "click3": []}
+    scores: dict[str, list[float]] = {}
     embed_s, prompt_s = [], []
     for f in tqdm(frames, desc="evaluate", disable=not progress):
         ids = [i for i in data.segmentable_ids(f.instance) if i < 1000]  # the small objects
-        if not ids:
-            continue
-        t = time.perf_counter()
-        predictor.set_image(f.rgb)
-        embed_s.append(time.perf_counter() - t)
-        for obj in ids:
-            res, seconds = evaluate_object(predictor, f.instance == obj)
+        for k, obj in enumerate(ids):
+            gt = f.instance == obj
+            if k == 0 or distractors:
+                t = time.perf_counter()
+                predictor.set_image(with_distractor(f.rgb, gt) if distractors else f.rgb)
+                embed_s.append(time.perf_counter() - t)
+            res, seconds = evaluate_object(predictor, gt)
             prompt_s += seconds
-            for k, v in res.items():
-                scores[k].append(v)
-    if not scores["box"]:
+            for name, v in res.items():
+                scores.setdefault(name, []).append(v)
+    if not scores:
         raise InputError("no objects to evaluate in the generated frames; use more --pairs")
     return {"model": str(model), "adapter": predictor.model.name, "preset": preset, "seed": seed, "pairs": pairs,
-            "frames": len(embed_s), "objects": len(scores["box"]),
-            "box_iou": round(float(np.mean(scores["box"])), 4), "click1_iou": round(float(np.mean(scores["click1"])),
-                                                                                    4),
-            "click3_iou": round(float(np.mean(scores["click3"])), 4),
+            "distractors": distractors, "frames": len(frames), "objects": len(scores["box"]), **_summary(scores),
             "embed_ms": round(1000 * float(np.mean(embed_s)), 1),
             "prompt_ms": round(1000 * float(np.mean(prompt_s)), 1)}
 
 
-def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: Path | None) -> dict:
+def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: Path | None,
+                  distractors: bool = False) -> dict:
     """Box prompts on real masks (e.g. ../shared/data/real/obchange_masks); overlays for a look."""
     meta = json.loads(objects_json.read_text())
-    predictor = Predictor(model)
+    predictor = Predictor(model, restrict=False)
     rows = []
     for obj in meta["objects"]:
         img_path = images_root / obj["room"] / obj["scene"] / obj["frame"]
@@ -106,29 +135,50 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
         gt = cv2.imread(str(objects_json.parent / obj["mask"]), cv2.IMREAD_GRAYSCALE)
         if bgr is None or gt is None:
             raise InputError(f"{img_path if bgr is None else obj['mask']}: missing or unreadable")
+        gt = gt > 127
         rgb = bgr[..., ::-1].copy()
+        if distractors:
+            rgb = with_distractor(rgb, gt)
+        box = np.array(obj["box_xyxy"], np.float32)
         predictor.set_image(rgb)
-        pred = predictor.predict(box=np.array(obj["box_xyxy"], np.float32), multimask_output=False).masks[0]
+        raw = predictor.predict(box=box, multimask_output=False).masks[0]
+        pred = prompt_region.restrict(raw, box)
         rows.append({"object": f"{obj['room']}/{obj['scene']}/{obj['frame']}/{obj['object']}",
-                     "box_iou": round(iou(pred, gt > 127), 4)})
+                     "box_iou": round(iou(pred, gt), 4), "box_raw_iou": round(iou(raw, gt), 4),
+                     "outside_box": round(prompt_region.outside_box_share(raw, box), 4)})
         if overlays is not None:
             overlays.mkdir(parents=True, exist_ok=True)
             vis = rgb.astype(np.float32)
             vis[pred] = 0.5 * vis[pred] + 0.5 * np.array([255, 0, 0])
-            cnt, _ = cv2.findContours((gt > 127).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            vis[raw & ~pred] = 0.5 * vis[raw & ~pred] + 0.5 * np.array([255, 0, 255])  # cut by post-processing
+            cnt, _ = cv2.findContours(gt.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             vis = np.ascontiguousarray(vis.astype(np.uint8))
             cv2.drawContours(vis, cnt, -1, (0, 255, 0), 1)
             x0, y0, x1, y1 = obj["box_xyxy"]
             cv2.rectangle(vis, (x0, y0), (x1, y1), (255, 255, 0), 1)
-            write_image(overlays / f"{obj['room']}_{obj['frame'][:-4]}_{obj['object']}.png", vis)
-    return {"objects": rows, "box_iou_mean": round(float(np.mean([r["box_iou"] for r in rows])), 4)}
+            suffix = "_distractor" if distractors else ""
+            write_image(overlays / f"{obj['room']}_{obj['frame'][:-4]}_{obj['object']}{suffix}.png", vis)
+    leak = [r["outside_box"] for r in rows]
+    return {"objects": rows, "box_iou_mean": round(float(np.mean([r["box_iou"] for r in rows])), 4),
+            "box_raw_iou_mean": round(float(np.mean([r["box_raw_iou"] for r in rows])), 4),
+            "box_iou_min": round(float(min(r["box_iou"] for r in rows)), 4),
+            "outside_box_mean": round(float(np.mean(leak)), 4), "outside_box_worst": round(float(max(leak)), 4)}
 
 
 def table(result: dict, preset: str, seed: int, pairs: int) -> str:
-    lines = [f"{result['objects']} objects in {result['frames']} frames ({preset}, seeds {seed}..{seed + pairs - 1}), "
-             f"model {result['model']} ({result['adapter']} adapter)",
-             f"  box IoU {result['box_iou']:.3f}   1 click {result['click1_iou']:.3f}   "
-             f"3 clicks {result['click3_iou']:.3f}",
+    distractors = ", each object copied to the far corner (distractor)" if result["distractors"] else ""
+    lines = [f"{result['objects']} objects in {result['frames']} frames ({preset}, seeds {seed}..{seed + pairs - 1}"
+             f"{distractors}), model {result['model']} ({result['adapter']} adapter)",
+             f"  box IoU {result['box_iou']:.3f} (raw {result['box_raw_iou']:.3f})   1 click {result['click1_iou']:.3f}"
+             f"   3 clicks {result['click3_iou']:.3f}",
+             f"  raw box masks outside the box (+5 %): mean {100 * result['outside_box_mean']:.2f} %, worst "
+             f"{100 * result['outside_box_worst']:.1f} %",
              f"  latency: {result['embed_ms']:.1f} ms per embedding, {result['prompt_ms']:.1f} ms per prompt"]
-    lines += [f"  real {row['object']}: box IoU {row['box_iou']:.3f}" for row in result.get("real_objects", [])]
+    real = result.get("real")
+    if real:
+        lines.append(f"  real: box IoU mean {real['box_iou_mean']:.3f} (raw {real['box_raw_iou_mean']:.3f}), lowest "
+                     f"{real['box_iou_min']:.3f}; raw masks outside the box: mean {100 * real['outside_box_mean']:.2f} "
+                     f"%, worst {100 * real['outside_box_worst']:.1f} %")
+        lines += [f"    {row['object']}: box IoU {row['box_iou']:.3f} (raw {row['box_raw_iou']:.3f}, "
+                  f"{100 * row['outside_box']:.1f} % outside)" for row in real["objects"]]
     return "\n".join(lines)

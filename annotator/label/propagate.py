@@ -27,10 +27,11 @@ from annotator.segment.predictor import Predictor
 
 confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
                      "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
-                     "match": match.confs["mnn-ratio"], "kept_embeddings": 64}}
+                     "match": match.confs["mnn-ratio"], "kept_embeddings": 64, "restrict_masks": True}}
 # kept_embeddings: frames the forward sweep embeds and the backward sweep will need again are kept (4 MB each)
 # max_appearance_change: Bhattacharyya distance of the hue-saturation histograms of the object's mask in two
 # neighbouring frames; above it the moved box holds something else (a wide pan, a lost track)
+# restrict_masks: cut each mask to what its prompt allows (annotator.segment.prompt_region); False keeps the raw masks
 
 
 def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
@@ -98,20 +99,14 @@ def _scaled(p: FramePrompt, sx: float, sy: float) -> FramePrompt:
     return FramePrompt(p.frame, box, tuple((x * sx, y * sy) for x, y in p.points), p.labels)
 
 
-def _predict(predictor: Predictor, prompt: FramePrompt, size) -> tuple[np.ndarray, float]:
+def _predict(predictor: Predictor, prompt: FramePrompt) -> tuple[np.ndarray, float]:
     box = None if prompt.box is None else np.array(prompt.box, np.float32)
     points = np.array(prompt.points, np.float32).reshape(-1, 2) if prompt.points else None
     labels = np.array(prompt.labels, np.float32) if prompt.points else None
     single = box is not None  # a box is unambiguous; clicks alone get SAM's three masks, best by score
     pred = predictor.predict(point_coords=points, point_labels=labels, box=box, multimask_output=not single)
     k = pred.best
-    mask = pred.masks[k]
-    if prompt.box is not None:  # nothing outside the prompted box (+ margin) belongs to the object
-        x0, y0, x1, y1 = (int(round(v)) for v in _grow(prompt.box, 0.05, size))
-        keep = np.zeros_like(mask)
-        keep[y0:y1, x0:x1] = True
-        mask = mask & keep
-    return mask, float(pred.scores[k])
+    return pred.masks[k], float(pred.scores[k])
 
 
 def working_frame(frames: FrameSet, source_frame: int) -> int:
@@ -161,7 +156,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             track.stops.append(f"frame {frames.source_indices[f]}: {why}")
             return None
         embed(f)
-        mask, score = _predict(predictor, FramePrompt(f, moved), frames.size)
+        mask, score = _predict(predictor, FramePrompt(f, moved))
         before = track.masks[prev].sum()
         why = ("the predicted IoU collapsed" if score < conf["min_iou"] else "the mask vanished" if not mask.any()
                else "the mask jumped in size" if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1)
@@ -183,7 +178,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         for oid, track in tracks.items():
             if f in prompts[oid]:
                 embed(f)
-                track.masks[f], track.scores[f] = _predict(predictor, prompts[oid][f], frames.size)
+                track.masks[f], track.scores[f] = _predict(predictor, prompts[oid][f])
                 state[oid] = box_of(track.masks[f])
                 if state[oid] is None:
                     track.stops.append(f"frame {frames.source_indices[f]}: the prompt gave an empty mask")
@@ -242,7 +237,7 @@ class PromptSource(MaskSource):
             else:
                 done[o.id] = cached
         if todo:
-            predictor = Predictor(self.segmenter)
+            predictor = Predictor(self.segmenter, restrict=self.conf["restrict_masks"])
             for rec in sorted({o.recording for o in todo}):
                 group = [o for o in todo if o.recording == rec]
                 for track in propagate(self.conf, predictor, frames[rec], self.features[rec], group, self.progress):

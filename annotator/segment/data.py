@@ -2,8 +2,10 @@
 
 Frames are rendered from generated rooms (their instance maps give exact masks); samples are
 crops of the SAM-resized image around one object with prompts drawn as an annotator gives them:
-a box, one or a few clicks, a rough previous mask. Augmentation: colour, noise, blur, JPEG, and
-real-photograph backgrounds pasted behind the object.
+a box, one or a few clicks, a rough previous mask; the training loop adds corrective clicks on
+the model's own errors (``sampled_corrective_click``). Augmentation: colour, noise, blur, JPEG,
+real-photograph backgrounds pasted behind the object, and a copy of the object pasted near it (a
+same-coloured distractor that is not the object: what makes masks leak off the prompt).
 """
 
 from __future__ import annotations
@@ -89,6 +91,26 @@ def corrective_click(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, int]
     return None if best is None else (best[1], best[2])
 
 
+def sampled_corrective_click(rng: np.random.Generator, pred: np.ndarray, gt: np.ndarray
+                             ) -> tuple[np.ndarray, int] | None:
+    """A corrective click on the current error (training's interactive protocol): an error region
+    drawn by its area, a pixel in it drawn by its depth (so thin boundary bands get clicks too);
+    positive on a missed part, negative on a false one. None when the prediction is exact."""
+    err = pred != gt
+    if not err.any():
+        return None
+    count, regions = cv2.connectedComponents(err.astype(np.uint8), connectivity=8)
+    sizes = np.bincount(regions.ravel(), minlength=count)[1:].astype(np.float64)
+    region = 1 + int(rng.choice(count - 1, p=sizes / sizes.sum()))
+    inside = regions == region
+    dt = cv2.distanceTransform(np.pad(inside.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    idx = np.flatnonzero(inside.ravel())
+    weight = dt.ravel()[idx]
+    k = idx[rng.choice(len(idx), p=weight / weight.sum())]
+    y, x = divmod(int(k), gt.shape[1])
+    return np.array([x, y], np.float32), int(gt[y, x])
+
+
 def bbox(mask: np.ndarray) -> np.ndarray:
     ys, xs = np.nonzero(mask)
     return np.array([xs.min(), ys.min(), xs.max(), ys.max()], np.float32)
@@ -166,12 +188,32 @@ def _fix_region(pred: np.ndarray, gt: np.ndarray, point: np.ndarray) -> np.ndarr
 class CropSampler:
     """Random training crops (SAM-resized frame, one object, P prompts)."""
 
-    def __init__(self, frames: list[Frame], crop: int = 512, prompts: int = 3, seed: int = 0):
-        self.frames, self.crop, self.prompts = frames, crop, prompts
+    def __init__(self, frames: list[Frame], crop: int = 512, prompts: int = 3, seed: int = 0,
+                 distractors: float = 0.0):
+        self.frames, self.crop, self.prompts, self.distractors = frames, crop, prompts, distractors
         self.rng = np.random.default_rng(seed)
         self.transform = ResizeLongestSide(1024)
         self.index = [(i, obj) for i, f in enumerate(frames) for obj in segmentable_ids(f.instance)]
         self.photos = textures.photographs()
+
+    def _paste_distractor(self, img: np.ndarray, obj_mask: np.ndarray) -> np.ndarray:
+        """A rescaled copy of the object near it, never on its box (+10 %): the truth stays the object."""
+        rng, (h, w) = self.rng, obj_mask.shape
+        x0, y0, x1, y1 = bbox(obj_mask).astype(int)
+        bw, bh = x1 - x0 + 1, y1 - y0 + 1
+        scale = rng.uniform(0.6, 1.4)
+        pw, ph = max(2, int(bw * scale)), max(2, int(bh * scale))
+        patch = cv2.resize(img[y0:y1 + 1, x0:x1 + 1], (pw, ph), interpolation=cv2.INTER_LINEAR)
+        keep = cv2.resize(obj_mask[y0:y1 + 1, x0:x1 + 1].astype(np.uint8), (pw, ph), interpolation=cv2.INTER_NEAREST)
+        angle, dist = rng.uniform(0, 2 * np.pi), 0.6 * max(bw, bh) + 0.6 * max(pw, ph) + rng.uniform(5, 150)
+        px = int(np.clip((x0 + x1) / 2 + dist * np.cos(angle) - pw / 2, 0, w - pw))
+        py = int(np.clip((y0 + y1) / 2 + dist * np.sin(angle) - ph / 2, 0, h - ph))
+        mx, my = 0.1 * bw + 1, 0.1 * bh + 1
+        if px < x1 + mx and px + pw > x0 - mx and py < y1 + my and py + ph > y0 - my:
+            return img  # clipping put it on the object's box: no distractor this time
+        region = img[py:py + ph, px:px + pw]
+        region[keep > 0] = patch[keep > 0] * rng.uniform(0.85, 1.15, 3)
+        return img
 
     def _augment(self, rgb: np.ndarray, obj_mask: np.ndarray) -> np.ndarray:
         rng = self.rng
@@ -180,6 +222,8 @@ class CropSampler:
             photo = self.photos[int(rng.integers(len(self.photos)))]
             bg = cv2.resize(photo, rgb.shape[1::-1]) * 255
             img = np.where(obj_mask[..., None], img, bg)
+        if rng.random() < self.distractors:
+            img = self._paste_distractor(img, obj_mask)
         gain = rng.uniform(0.7, 1.3) * rng.uniform(0.85, 1.15, 3)
         img = (img - 128) * rng.uniform(0.75, 1.25) + 128
         img = img * gain

@@ -1,15 +1,20 @@
-"""The predictor: set an image once (its embedding is cached), then predict many prompts."""
+"""The predictor: set an image once (its embedding is cached), then predict many prompts; the masks
+it returns are cut to what the prompt allows (``prompt_region``) unless made with ``restrict=False``."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from dataclasses import replace
+
+from annotator.segment import prompt_region
 from annotator.segment.onnx_models import OnnxSegmenter, Prediction, Prompt, load_segmenter
 
 
 class Predictor:
-    def __init__(self, model: OnnxSegmenter | str = "bundled"):
+    def __init__(self, model: OnnxSegmenter | str = "bundled", restrict: bool = True):
         self.model = load_segmenter(model) if isinstance(model, str) else model
+        self.restrict = restrict
         self._embedding = None
 
     def set_image(self, image: np.ndarray) -> None:
@@ -38,7 +43,11 @@ class Predictor:
         return self.predict_batch([prompt], multimask_output)[0]
 
     def predict_batch(self, prompts: list[Prompt], multimask_output: bool = True) -> list[Prediction]:
-        return self.model.decode(self._require(), prompts, multimask_output)
+        predictions = self.model.decode(self._require(), prompts, multimask_output)
+        if not self.restrict:
+            return predictions
+        return [replace(pred, masks=np.stack([prompt_region.restrict(m, p.box, p.points, p.labels)
+                                              for m in pred.masks])) for pred, p in zip(predictions, prompts)]
 
     def _require(self):
         if self._embedding is None:

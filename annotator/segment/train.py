@@ -5,6 +5,11 @@
 renders training frames from pairs TRAIN_SEEDS + i (default and hard presets) and validation
 frames from VAL_SEEDS + i, trains with AdamW and a cosine schedule, keeps the checkpoint with
 the best validation IoU, and exports encoder.onnx / decoder.onnx plus model.json.
+
+SAM's interactive protocol: the last prompt of every crop is made in the loop from the model's
+own predictions — one click (best of the multimask outputs), then one or two corrective clicks
+drawn on its current error, each round fed its previous low-res logits — and only the last round
+is trained, so that an added click learns to fix what the model itself got wrong.
 """
 
 from __future__ import annotations
@@ -25,10 +30,13 @@ from annotator.training import bce_dice, fit, seed_everything
 confs = {
     "bundled": {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
                 "iters": 2400, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
-                "val_every": 300, "seed": 0, "threads": 2},
+                "val_every": 300, "seed": 0, "threads": 2, "distractors": 0.0, "interactive": False},
+    "bundled-v2": {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
+                   "iters": 2400, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
+                   "val_every": 300, "seed": 0, "threads": 2, "distractors": 0.35, "interactive": True},
     "smoke": {"train_pairs": 2, "hard_pairs": 0, "val_pairs": 1, "frames_per_recording": 3,
               "iters": 4, "batch": 2, "prompts": 2, "crop": 256, "lr": 1e-3, "weight_decay": 1e-4,
-              "val_every": 2, "seed": 0, "threads": 2},
+              "val_every": 2, "seed": 0, "threads": 2, "distractors": 0.5, "interactive": True},
 }
 
 
@@ -71,6 +79,57 @@ def _forward(model, batch, prompts: int):
     return logits, iou, target
 
 
+def _interactive(model, batch, prompts: int, rng: np.random.Generator):
+    """``batch`` with the last prompt of every crop replaced by a round of SAM's interactive protocol
+    on the model's own predictions (no gradient through the earlier rounds)."""
+    image, points, labels, mask_input, has_mask, gt = batch
+    slots = torch.arange(prompts - 1, len(gt), prompts)
+    gt_np = gt[slots].numpy() > 0.5
+    clicks = [[data.central_click(g) if rng.random() < 0.5 else _interior_click(rng, g)] for g in gt_np]
+    click_labels = [[1] for _ in gt_np]
+    with torch.no_grad():
+        emb = model.image_encoder(image)
+        low, iou = model.decode(emb, *_points(clicks, click_labels), torch.zeros_like(mask_input[slots]),
+                                torch.zeros(len(slots)))
+        best = iou[:, 1:].argmax(1) + 1
+        low = low[torch.arange(len(slots)), best][:, None]
+        for round_ in range(int(rng.integers(1, 3))):
+            pred = F.interpolate(low, size=gt.shape[-2:], mode="bilinear", align_corners=False)[:, 0].numpy() > 0
+            for i, (p, g) in enumerate(zip(pred, gt_np)):
+                corr = data.sampled_corrective_click(rng, p, g)
+                if corr is not None:
+                    clicks[i].append(corr[0])
+                    click_labels[i].append(corr[1])
+            if round_ == 0 and rng.random() < 0.5:
+                break
+            low = model.decode(emb, *_points(clicks, click_labels), low, torch.ones(len(slots)))[0][:, :1]
+    pts, labs = _points(clicks, click_labels)
+    n = max(points.shape[1], pts.shape[1])
+    points = torch.cat([points, torch.zeros(len(points), n - points.shape[1], 2)], 1)
+    labels = torch.cat([labels, torch.full((len(labels), n - labels.shape[1]), -1.0)], 1)
+    points[slots], labels[slots] = 0.0, -1.0
+    points[slots, :pts.shape[1]], labels[slots, :labs.shape[1]] = pts, labs
+    mask_input, has_mask = mask_input.clone(), has_mask.clone()
+    mask_input[slots], has_mask[slots] = low, 1.0
+    return image, points, labels, mask_input, has_mask, gt
+
+
+def _interior_click(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
+    idx = np.flatnonzero(mask.ravel())
+    k = idx[rng.integers(len(idx))]
+    return np.array([k % mask.shape[1], k // mask.shape[1]], np.float32)
+
+
+def _points(clicks: list[list[np.ndarray]], labels: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(len(c) for c in clicks)
+    pts = torch.zeros(len(clicks), n, 2)
+    labs = torch.full((len(clicks), n), -1.0)
+    for i, (c, lab) in enumerate(zip(clicks, labels)):
+        pts[i, :len(c)] = torch.from_numpy(np.stack(c))
+        labs[i, :len(lab)] = torch.tensor(lab, dtype=torch.float32)
+    return pts, labs
+
+
 def _losses(logits, iou_pred, gt):
     target = gt[:, None].expand_as(logits)
     per_mask = bce_dice(logits, target, (2, 3))  # (B, 4)
@@ -91,7 +150,9 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
     train += _frames(cache, "train", data.TRAIN_SEEDS + 500_000, conf["hard_pairs"], "hard", max(2, per // 2), progress)
     val = _frames(cache, "val", data.VAL_SEEDS, conf["val_pairs"], "default", per, progress)
     render_s = time.perf_counter() - t0
-    sampler = data.CropSampler(train, conf["crop"], conf["prompts"], seed=conf["seed"])
+    sampler = data.CropSampler(train, conf["crop"], conf["prompts"], seed=conf["seed"],
+                               distractors=conf["distractors"])
+    rng = np.random.default_rng(conf["seed"] + 1)
     val_batches = [_batch(data.CropSampler(val, conf["crop"], conf["prompts"], seed=123), conf["batch"])
                    for _ in range(6)]
     model = PromptableSegmenter()
@@ -99,7 +160,12 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
 
     def step():
         model.train()
-        logits, iou, gt = _forward(model, _batch(sampler, conf["batch"]), conf["prompts"])
+        batch = _batch(sampler, conf["batch"])
+        if conf["interactive"]:
+            model.eval()  # the earlier rounds as at inference (BatchNorm's running statistics)
+            batch = _interactive(model, batch, conf["prompts"], rng)
+            model.train()
+        logits, iou, gt = _forward(model, batch, conf["prompts"])
         last["loss"], _ = _losses(logits, iou, gt)
         return last["loss"], {"loss": f"{last['loss'].item():.3f}"}
 

@@ -40,12 +40,14 @@ class Inputs:
     intrinsics: list[float] | None = None  # fx, fy, cx, cy at the source resolution
     query_sampling: dict | None = None  # {"stride": N} or {"keyframes": T}: the query frames labelled
     proposals: bool = True  # propose the changed objects (besides the prompted ones)
+    restrict_masks: bool = True  # cut the segmenter's masks to what each prompt allows (segment.prompt_region)
     source: MaskSource | None = None  # instead of prompts and proposals (e.g. the exact ground truth)
 
     def key(self) -> str:
         """Identifies what a run of these inputs produces: the recordings' content, the prompts and the options."""
         parts = {"segmenter": self.segmenter, "warp": self.warp, "intrinsics": self.intrinsics,
                  "query_sampling": self.query_sampling, "proposals": self.proposals,
+                 "restrict_masks": self.restrict_masks,
                  "prompts": hashlib.sha1(Path(self.prompts).read_bytes()).hexdigest() if self.prompts else None}
         for name in ("query", "auxiliary", "reference"):
             path = getattr(self, name)
@@ -99,12 +101,13 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
         model = colmap.reconstruct(colmap.confs[conf["colmap"]], matched, work, intrinsics, verbose=verbose)
         lap("colmap")
     source = inputs.source
+    propagate_conf = dict(propagate.confs[conf["propagate"]], restrict_masks=inputs.restrict_masks)
     if source is None and inputs.proposals:
-        source = proposals.ProposalSource(proposals.confs[conf["proposals"]], propagate.confs[conf["propagate"]],
+        source = proposals.ProposalSource(proposals.confs[conf["proposals"]], propagate_conf,
                                           prompts, inputs.segmenter, given_recordings, matched.features, work,
                                           progress)
     elif source is None:
-        source = propagate.PromptSource(propagate.confs[conf["propagate"]], prompts, inputs.segmenter,
+        source = propagate.PromptSource(propagate_conf, prompts, inputs.segmenter,
                                         matched.features, work / "objects", progress)
     tracks = source.tracks(frames)
     lap("tracks")
