@@ -44,3 +44,24 @@ def test_bundled_probabilities_rank_changed_pixels_above_unchanged_ones():
     neg = np.concatenate([p[~m] for p, m in zip(pred.probs, masks)])
     assert _auc(pos, neg) > 0.8
     assert pos.mean() > 5 * neg.mean()
+
+
+def test_real_dev_protocol_scores_same_and_cross_view(tmp_path, capsys, real_data):
+    """``annotate eval model --real``: every masked ObChange frame scored against all of scene1 and
+    against scene1 without the frame of its own viewpoint, with an overlay per frame and setting."""
+    import json
+
+    from annotator.cli import main as cli
+
+    code = cli(["-q", "eval", "model", "--real", str(real_data), "--overlays", str(tmp_path / "ov")])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    masked = {(o["room"], o["frame"]) for o in
+              json.loads((real_data / "obchange_masks" / "objects.json").read_text())["objects"]}
+    assert len(result["frames"]) == len(masked) == 4
+    for row in result["frames"]:
+        room = row["frame"].split("/")[0]
+        sweep = len(list((real_data / "obchange" / room / "scene1").glob("*.jpg")))
+        assert row["same_view"]["reference_frames"] == sweep and row["cross_view"]["reference_frames"] == sweep - 1
+        assert 0 <= row["cross_view"]["f1"] <= 1 and 0 <= row["same_view"]["false_alarm_share"] < 1
+    assert len(list((tmp_path / "ov").glob("*_cross_view.png"))) == 4

@@ -121,3 +121,75 @@ def table(result: dict) -> str:
                      f"{fmt(m['false_alarm_rate'])}")
     lines.append(f"VSCDNet / best baseline F1: {result['f1_ratio_to_best_baseline']:.2f}x")
     return "\n".join(lines)
+
+
+def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlays: Path | None = None) -> dict:
+    """The dev protocol on real revisits (``../shared/data/real``): the query is the whole sweep of
+    the masked frame's visit (as a query video's keyframes), the reference the room's scene1 sweep,
+    and every frame with masked changes (``obchange_masks/objects.json``: the union of its objects
+    is the truth) is scored twice — **same-view** (every scene1 frame, one of them taken from the
+    query frame's own viewpoint) and **cross-view** (scene1 without the frame of the query frame's
+    index, so it must be matched to a neighbouring viewpoint, as along a different path).
+    Frame-wise F1 per frame and setting, and the share of the frame marked outside the truth."""
+    import cv2
+
+    from annotator.errors import InputError
+    from annotator.io.recording import open_recording
+
+    objects_json = Path(masks_dir) / "objects.json"
+    if not objects_json.is_file():
+        raise InputError(f"{masks_dir}: no objects.json; pass the obchange_masks folder of the real data")
+    net, info = load_model(model)
+    threshold, min_area = mask_settings(info)
+    predictor = VSCDPredictor(net)
+    truth: dict[tuple[str, str, str], np.ndarray] = {}
+    for obj in json.loads(objects_json.read_text())["objects"]:
+        mask = cv2.imread(str(Path(masks_dir) / obj["mask"]), cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise InputError(f"{Path(masks_dir) / obj['mask']}: missing or unreadable mask")
+        key = (obj["room"], obj["scene"], obj["frame"])
+        truth[key] = truth.get(key, np.zeros(mask.shape, bool)) | (mask > 127)
+    def sweep(folder: Path) -> tuple[list[str], list[np.ndarray]]:
+        if not folder.is_dir():
+            raise InputError(f"{folder}: missing; pass --real-images, the obchange folder of the real data")
+        rec = open_recording(folder)
+        return [p.name for p in rec.files], [f for _, f in rec.frames(list(range(rec.num_frames)))]
+
+    rows = []
+    for (room, scene, frame), gt in sorted(truth.items()):
+        ref_names, ref = sweep(Path(images_root) / room / "scene1")
+        query_names, queries = sweep(Path(images_root) / room / scene)
+        if frame not in query_names:
+            raise InputError(f"{Path(images_root) / room / scene / frame}: missing; pass --real-images, the "
+                             "obchange folder of the real data")
+        i, query = query_names.index(frame), queries[query_names.index(frame)]
+        row = {"frame": f"{room}/{scene}/{frame}", "changed_share": round(float(gt.mean()), 4)}
+        same = list(range(len(ref)))
+        for setting, keep in (("same_view", same), ("cross_view", [k for k in same if ref_names[k] != frame])):
+            pred = binarize(predictor.predict([ref[k] for k in keep], queries).probs[i], threshold, min_area)
+            row[setting] = {"f1": round(frame_f1(pred, gt), 4), "reference_frames": len(keep),
+                            "false_alarm_share": round(float((pred & ~gt).mean()), 4)}
+            if overlays is not None:
+                vis = query.astype(np.float32)
+                vis[pred] = 0.5 * vis[pred] + 0.5 * np.array([255, 0, 0])
+                vis = np.ascontiguousarray(vis.astype(np.uint8))
+                contours, _ = cv2.findContours(gt.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+                cv2.drawContours(vis, contours, -1, (0, 255, 0), 2)
+                write_image(Path(overlays) / f"{room}_{scene}_{Path(frame).stem}_{setting}.png", vis)
+        rows.append(row)
+    summary = {s: {"f1": round(float(np.mean([r[s]["f1"] for r in rows])), 4),
+                   "false_alarm_share": round(float(np.mean([r[s]["false_alarm_share"] for r in rows])), 4)}
+               for s in ("same_view", "cross_view")}
+    return {"model": str(model), "frames": rows, **summary,
+            "cross_to_same_view": round(summary["cross_view"]["f1"] / max(summary["same_view"]["f1"], 1e-9), 3)}
+
+
+def real_table(result: dict) -> str:
+    lines = [f"real dev frames, model {result['model']}: frame-wise F1 (share of the frame falsely marked)",
+             f"{'query frame':32s} {'same-view':>18s} {'cross-view':>18s}"]
+    cell = lambda r: f"{r['f1']:.3f} ({100 * r['false_alarm_share']:4.1f} %)"  # noqa: E731
+    for row in result["frames"]:
+        lines.append(f"{row['frame']:32s} {cell(row['same_view']):>18s} {cell(row['cross_view']):>18s}")
+    lines.append(f"{'mean':32s} {cell(result['same_view']):>18s} {cell(result['cross_view']):>18s}")
+    lines.append(f"cross-view / same-view F1: {result['cross_to_same_view']:.2f}")
+    return "\n".join(lines)

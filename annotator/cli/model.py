@@ -87,6 +87,15 @@ def cmd_train_model(args) -> None:
 def cmd_eval_model(args) -> None:
     from vscd_model import evaluate
 
+    if args.real:  # the real dev protocol only
+        if args.overlays:
+            opt.check_output(args.overlays, [args.real, args.real_images])
+        result = evaluate.evaluate_real(args.model, args.real / "obchange_masks", args.real_images or
+                                        args.real / "obchange", args.overlays)
+        if not args.json:
+            print(evaluate.real_table(result))
+        print(json.dumps(result))
+        return
     with opt.work_folder(args.work) as work:
         result = evaluate.main(args.model, args.preset, args.seed, args.pairs, work, args.cache,
                                args.keyframes, progress=not args.quiet)
@@ -173,6 +182,11 @@ def add_commands(sub, train, evaluate, bench) -> None:
     opt.add_keyframes(e)
     e.add_argument("--work", type=Path, help="keep test pairs and predictions here (reruns reuse the pairs)")
     opt.add_cache(e, "vscd", "validation pairs for the baseline's tuning")
+    e.add_argument("--real", type=Path, metavar="REAL",
+                   help="instead: the real dev protocol, same-view and cross-view, on REAL/obchange_masks "
+                        "(e.g. ../shared/data/real)")
+    e.add_argument("--real-images", type=Path, help="the ObChange rooms (default: REAL/obchange)")
+    e.add_argument("--overlays", type=Path, help="with --real: save each frame's prediction overlays here")
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_model)
 
