@@ -128,7 +128,7 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
     """Box prompts on real masks (e.g. ../shared/data/real/obchange_masks); overlays for a look."""
     meta = json.loads(objects_json.read_text())
     predictor = Predictor(model, restrict=False)
-    rows = []
+    rows, embed_s, prompt_s = [], [], []
     for obj in meta["objects"]:
         img_path = images_root / obj["room"] / obj["scene"] / obj["frame"]
         bgr = cv2.imread(str(img_path))
@@ -140,8 +140,12 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
         if distractors:
             rgb = with_distractor(rgb, gt)
         box = np.array(obj["box_xyxy"], np.float32)
+        t = time.perf_counter()
         predictor.set_image(rgb)
+        embed_s.append(time.perf_counter() - t)
+        t = time.perf_counter()
         raw = predictor.predict(box=box, multimask_output=False).masks[0]
+        prompt_s.append(time.perf_counter() - t)
         pred = prompt_region.restrict(raw, box)
         rows.append({"object": f"{obj['room']}/{obj['scene']}/{obj['frame']}/{obj['object']}",
                      "box_iou": round(iou(pred, gt), 4), "box_raw_iou": round(iou(raw, gt), 4),
@@ -162,7 +166,9 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
     return {"objects": rows, "box_iou_mean": round(float(np.mean([r["box_iou"] for r in rows])), 4),
             "box_raw_iou_mean": round(float(np.mean([r["box_raw_iou"] for r in rows])), 4),
             "box_iou_min": round(float(min(r["box_iou"] for r in rows)), 4),
-            "outside_box_mean": round(float(np.mean(leak)), 4), "outside_box_worst": round(float(max(leak)), 4)}
+            "outside_box_mean": round(float(np.mean(leak)), 4), "outside_box_worst": round(float(max(leak)), 4),
+            "size": list(rgb.shape[1::-1]), "embed_ms": round(1000 * float(np.mean(embed_s)), 1),
+            "prompt_ms": round(1000 * float(np.mean(prompt_s)), 1)}
 
 
 def table(result: dict, preset: str, seed: int, pairs: int) -> str:
@@ -178,7 +184,8 @@ def table(result: dict, preset: str, seed: int, pairs: int) -> str:
     if real:
         lines.append(f"  real: box IoU mean {real['box_iou_mean']:.3f} (raw {real['box_raw_iou_mean']:.3f}), lowest "
                      f"{real['box_iou_min']:.3f}; raw masks outside the box: mean {100 * real['outside_box_mean']:.2f} "
-                     f"%, worst {100 * real['outside_box_worst']:.1f} %")
+                     f"%, worst {100 * real['outside_box_worst']:.1f} %; at {real['size'][0]}x{real['size'][1]} "
+                     f"{real['embed_ms']:.1f} ms per embedding, {real['prompt_ms']:.1f} ms per prompt")
         lines += [f"    {row['object']}: box IoU {row['box_iou']:.3f} (raw {row['box_raw_iou']:.3f}, "
                   f"{100 * row['outside_box']:.1f} % outside)" for row in real["objects"]]
     return "\n".join(lines)
