@@ -149,3 +149,20 @@ def test_reconstruction_is_deterministic_and_keyed(tmp_path):
     fixed = PinholeCamera(250.0, 250.0, 159.5, 119.5, *m.frames["query"].size)
     rebuilt = colmap.reconstruct(conf, m, tmp_path / "first", fixed)
     assert rebuilt.camera.fx == 250.0 and (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns != stamp
+
+
+def test_discs_are_the_union_of_drawn_circles():
+    """The hull's projection splats its voxels with one dilation per radius: the pixels must be exactly
+    those of drawing every disc, also for discs cut by the frame's border."""
+    import cv2
+    import numpy as np
+
+    from annotator.warps.colmap import discs
+
+    rng = np.random.default_rng(0)
+    centres = np.concatenate([rng.uniform(-12, 172, (400, 2)) * [1, 0.75], [[2.5, 3.5], [-4.0, 60.0]]])
+    radii = np.concatenate([rng.integers(1, 7, 400), [3, 6]])
+    drawn = np.zeros((120, 160), np.uint8)
+    for (u, v), r in zip(centres, radii):
+        cv2.circle(drawn, (int(round(u)), int(round(v))), int(r), 1, -1)
+    assert np.array_equal(discs(centres, radii, (120, 160)), drawn.astype(bool))

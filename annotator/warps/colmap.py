@@ -352,13 +352,29 @@ def hull_mask(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray
         return None, "the masks carve the hull away (inconsistent masks or poses)"
     uv, z = project(model.camera, model.poses["query"][q_frame], keep_pts)
     voxel = float(np.max((hi - lo) / (g - 1)))
-    out = np.zeros((model.camera.height, model.camera.width), np.uint8)
     front = z > 0.01
-    for (u, v), zz in zip(uv[front], z[front]):
-        r = max(int(np.ceil(0.6 * model.camera.fx * voxel / zz)), 1)
-        cv2.circle(out, (int(round(u)), int(round(v))), r, 1, -1)
+    radii = np.maximum(np.ceil(0.6 * model.camera.fx * voxel / z[front]).astype(int), 1)
+    out = discs(uv[front], radii, (model.camera.height, model.camera.width))
     recs = sorted({v[0] for v in views})
-    return out.astype(bool), f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"
+    return out, f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"
+
+
+def discs(centres: np.ndarray, radii: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The union of filled discs (``cv2.circle`` of each radius at each rounded centre) as a (H, W) bool
+    mask: centres of one radius are marked on a canvas padded by that radius and dilated by that disc, one
+    dilation per distinct radius instead of one drawing call per disc (a hull projects ~10^4 voxels)."""
+    h, w = shape
+    out = np.zeros(shape, bool)
+    xy = np.round(centres).astype(np.int64).reshape(-1, 2)
+    for r in np.unique(radii):
+        r = int(r)
+        sel = xy[radii == r] + r  # canvas coordinates
+        keep = (sel[:, 0] >= 0) & (sel[:, 0] < w + 2 * r) & (sel[:, 1] >= 0) & (sel[:, 1] < h + 2 * r)
+        canvas = np.zeros((h + 2 * r, w + 2 * r), np.uint8)
+        canvas[sel[keep, 1], sel[keep, 0]] = 1
+        disc = cv2.circle(np.zeros((2 * r + 1, 2 * r + 1), np.uint8), (r, r), r, 1, -1)
+        out |= cv2.dilate(canvas, disc, borderType=cv2.BORDER_CONSTANT, borderValue=0)[r:r + h, r:r + w] > 0
+    return out
 
 
 def summary(model: Model3D, frames: dict) -> dict:
