@@ -10,14 +10,18 @@ model's own calibration used.
 from __future__ import annotations
 
 import json
+from functools import lru_cache
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from annotator import score
+from annotator.errors import InputError
 from annotator.io.atomic import write_image, write_json
 from annotator.io.labels import LabelSet, frame_name
+from annotator.io.recording import open_recording
 from annotator.synth import generate, splits
 from vscd_model import data
 from vscd_model.baseline import ImageDifferenceBaseline
@@ -130,12 +134,8 @@ def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlay
     is the truth) is scored twice — **same-view** (every scene1 frame, one of them taken from the
     query frame's own viewpoint) and **cross-view** (scene1 without the frame of the query frame's
     index, so it must be matched to a neighbouring viewpoint, as along a different path).
-    Frame-wise F1 per frame and setting, and the share of the frame marked outside the truth."""
-    import cv2
-
-    from annotator.errors import InputError
-    from annotator.io.recording import open_recording
-
+    Frame-wise F1 per frame and setting, and the share of the frame marked outside the truth. Each sweep
+    is read once, and the same-view prediction made once per visit (it serves all its masked frames)."""
     objects_json = Path(masks_dir) / "objects.json"
     if not objects_json.is_file():
         raise InputError(f"{masks_dir}: no objects.json; pass the obchange_masks folder of the real data")
@@ -149,25 +149,34 @@ def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlay
             raise InputError(f"{Path(masks_dir) / obj['mask']}: missing or unreadable mask")
         key = (obj["room"], obj["scene"], obj["frame"])
         truth[key] = truth.get(key, np.zeros(mask.shape, bool)) | (mask > 127)
-    def sweep(folder: Path) -> tuple[list[str], list[np.ndarray]]:
+
+    @lru_cache(maxsize=None)
+    def sweep(room: str, scene: str) -> tuple[list[str], list[np.ndarray]]:
+        folder = Path(images_root) / room / scene
         if not folder.is_dir():
             raise InputError(f"{folder}: missing; pass --real-images, the obchange folder of the real data")
         rec = open_recording(folder)
         return [p.name for p in rec.files], [f for _, f in rec.frames(list(range(rec.num_frames)))]
 
+    @lru_cache(maxsize=None)
+    def probs(room: str, scene: str, without: str | None) -> np.ndarray:
+        """The visit's sweep predicted against scene1 (less the frame named ``without``)."""
+        names, ref = sweep(room, "scene1")
+        return predictor.predict([f for n, f in zip(names, ref) if n != without], sweep(room, scene)[1]).probs
+
     rows = []
     for (room, scene, frame), gt in sorted(truth.items()):
-        ref_names, ref = sweep(Path(images_root) / room / "scene1")
-        query_names, queries = sweep(Path(images_root) / room / scene)
+        ref_names, query_names = sweep(room, "scene1")[0], sweep(room, scene)[0]
         if frame not in query_names:
             raise InputError(f"{Path(images_root) / room / scene / frame}: missing; pass --real-images, the "
                              "obchange folder of the real data")
-        i, query = query_names.index(frame), queries[query_names.index(frame)]
+        i = query_names.index(frame)
+        query = sweep(room, scene)[1][i]
         row = {"frame": f"{room}/{scene}/{frame}", "changed_share": round(float(gt.mean()), 4)}
-        same = list(range(len(ref)))
-        for setting, keep in (("same_view", same), ("cross_view", [k for k in same if ref_names[k] != frame])):
-            pred = binarize(predictor.predict([ref[k] for k in keep], queries).probs[i], threshold, min_area)
-            row[setting] = {"f1": round(frame_f1(pred, gt), 4), "reference_frames": len(keep),
+        for setting, without in (("same_view", None), ("cross_view", frame)):
+            pred = binarize(probs(room, scene, without)[i], threshold, min_area)
+            keep = len(ref_names) - (without in ref_names)
+            row[setting] = {"f1": round(frame_f1(pred, gt), 4), "reference_frames": keep,
                             "false_alarm_share": round(float((pred & ~gt).mean()), 4)}
             if overlays is not None:
                 vis = query.astype(np.float32)

@@ -24,6 +24,7 @@ from annotator.label.tracks import MaskSource, ObjectTrack
 from annotator.matching import match
 from annotator.matching.features import FeatureSet
 from annotator.segment.predictor import Predictor
+from annotator.segment.prompt_region import grow
 
 confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
                      "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
@@ -41,13 +42,6 @@ def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
     return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
 
 
-def _grow(box, margin: float, size: tuple[int, int]):
-    x0, y0, x1, y1 = box
-    dx, dy = margin * (x1 - x0), margin * (y1 - y0)
-    w, h = size
-    return max(0.0, x0 - dx), max(0.0, y0 - dy), min(float(w), x1 + dx), min(float(h), y1 + dy)
-
-
 class Motion:
     """Feature matches between two working frames of one recording (computed once per pair)."""
 
@@ -63,7 +57,7 @@ class Motion:
     def move_box(self, box, a: int, b: int, size: tuple[int, int]) -> tuple[tuple | None, str]:
         """``box`` of frame a carried into frame b, or None with the reason."""
         src, dst = self(a, b)
-        x0, y0, x1, y1 = _grow(box, self.conf["box_margin"], size)
+        x0, y0, x1, y1 = grow(box, self.conf["box_margin"], size)
         inside = (src[:, 0] >= x0) & (src[:, 0] < x1) & (src[:, 1] >= y0) & (src[:, 1] < y1)
         for sel in (inside, np.ones(len(src), bool)):  # the object's own features, else the frame's
             if sel.sum() >= self.conf["min_matches"]:

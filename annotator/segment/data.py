@@ -91,6 +91,19 @@ def corrective_click(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, int]
     return None if best is None else (best[1], best[2])
 
 
+def interior_click(rng: np.random.Generator, mask: np.ndarray, power: float = 0.0,
+                   depth: np.ndarray | None = None) -> list[int]:
+    """A pixel of ``mask`` (x, y) drawn with weight depth ** power (``depth``: the mask's distance
+    transform; power 0: uniformly, 2: mostly deep inside, where a person clicks)."""
+    inside = np.flatnonzero(mask.ravel())
+    if power:
+        p = depth.ravel()[inside] ** power
+        k = inside[rng.choice(len(inside), p=p / p.sum())]
+    else:
+        k = inside[rng.integers(len(inside))]
+    return [int(k % mask.shape[1]), int(k // mask.shape[1])]
+
+
 def sampled_corrective_click(rng: np.random.Generator, pred: np.ndarray, gt: np.ndarray
                              ) -> tuple[np.ndarray, int] | None:
     """A corrective click on the current error (training's interactive protocol): an error region
@@ -123,21 +136,15 @@ def _random_prompt(rng: np.random.Generator, mask: np.ndarray, low_res: int):
     x0, y0, x1, y1 = bbox(mask)
     w, h = x1 - x0 + 1, y1 - y0 + 1
     dt = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    inside = np.flatnonzero(mask.ravel())
-
-    def interior_click(power):
-        p = dt.ravel()[inside] ** power
-        k = inside[rng.choice(len(inside), p=p / p.sum())]
-        return [k % mask.shape[1], k // mask.shape[1]]
 
     if kind in ("click", "clicks", "box_click", "mask", "correct"):
-        pts.append(interior_click(2.0))
+        pts.append(interior_click(rng, mask, 2.0, dt))
         labels.append(1)
     if kind == "clicks":
         ring = cv2.dilate(mask.astype(np.uint8), np.ones((31, 31), np.uint8)).astype(bool) & ~mask
         for _ in range(int(rng.integers(1, 3))):
             if rng.random() < 0.5 or not ring.any():
-                pts.append(interior_click(0.5))
+                pts.append(interior_click(rng, mask, 0.5, dt))
                 labels.append(1)
             else:
                 ring_idx = np.flatnonzero(ring.ravel())

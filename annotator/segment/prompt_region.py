@@ -22,14 +22,20 @@ import numpy as np
 BOX_MARGIN = 0.05
 
 
-def grown_box(box, margin: float, size: tuple[int, int]) -> tuple[int, int, int, int]:
-    """Integer pixel bounds (x0, y0, x1, y1; x1, y1 exclusive) of ``box`` grown by ``margin`` of its
-    width and height per side, clipped to an image of ``size`` (width, height)."""
+def grow(box, margin: float, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """``box`` grown by ``margin`` of its width and height per side, clipped to an image of ``size`` (width,
+    height)."""
     x0, y0, x1, y1 = (float(v) for v in box)
     dx, dy = margin * (x1 - x0), margin * (y1 - y0)
     w, h = size
-    return (max(0, int(np.floor(x0 - dx))), max(0, int(np.floor(y0 - dy))),
-            min(w, int(np.ceil(x1 + dx)) + 1), min(h, int(np.ceil(y1 + dy)) + 1))
+    return max(0.0, x0 - dx), max(0.0, y0 - dy), min(float(w), x1 + dx), min(float(h), y1 + dy)
+
+
+def grown_box(box, margin: float, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Integer pixel bounds (x0, y0, x1, y1; x1, y1 exclusive) of ``grow(box, margin, size)``, rounded outward."""
+    x0, y0, x1, y1 = grow(box, margin, size)
+    w, h = size
+    return int(np.floor(x0)), int(np.floor(y0)), min(w, int(np.ceil(x1)) + 1), min(h, int(np.ceil(y1)) + 1)
 
 
 def outside_box_share(mask: np.ndarray, box, margin: float = BOX_MARGIN) -> float:

@@ -85,7 +85,8 @@ def _interactive(model, batch, prompts: int, rng: np.random.Generator):
     image, points, labels, mask_input, has_mask, gt = batch
     slots = torch.arange(prompts - 1, len(gt), prompts)
     gt_np = gt[slots].numpy() > 0.5
-    clicks = [[data.central_click(g) if rng.random() < 0.5 else _interior_click(rng, g)] for g in gt_np]
+    clicks = [[data.central_click(g) if rng.random() < 0.5 else np.array(data.interior_click(rng, g), np.float32)]
+              for g in gt_np]
     click_labels = [[1] for _ in gt_np]
     with torch.no_grad():
         emb = model.image_encoder(image)
@@ -112,12 +113,6 @@ def _interactive(model, batch, prompts: int, rng: np.random.Generator):
     mask_input, has_mask = mask_input.clone(), has_mask.clone()
     mask_input[slots], has_mask[slots] = low, 1.0
     return image, points, labels, mask_input, has_mask, gt
-
-
-def _interior_click(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
-    idx = np.flatnonzero(mask.ravel())
-    k = idx[rng.integers(len(idx))]
-    return np.array([k % mask.shape[1], k // mask.shape[1]], np.float32)
 
 
 def _points(clicks: list[list[np.ndarray]], labels: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
