@@ -9,7 +9,7 @@ from annotator.warps.homography import warp_points
 from vscd_model import transforms
 from vscd_model.modeling.small_encoder import SmallConvEncoder
 from vscd_model.modeling.vscdnet import HeadConf, VSCDNet
-from vscd_model.prior_flow import FlowPrior
+from vscd_model.prior_flow import FlowPrior, confs
 
 SIZE = 256
 
@@ -117,3 +117,44 @@ def test_threads_give_the_same_flows_as_one():
     one = FlowPrior(frames, {"workers": 1}).set_query(query)(qi, ri)
     two = FlowPrior(frames, {"workers": 2}).set_query(query)(qi, ri)
     assert torch.equal(one, two) and one.abs().max() > 1
+
+
+def test_flows_on_a_coarser_grid_are_the_same_flows_in_its_pixels():
+    frames = np.stack([textured(seed) for seed in range(2)])
+    query = np.stack([cv2.warpAffine(f, similarity(3.0, 1.02, 9.0, 4.0)[:2], (SIZE, SIZE)) for f in frames])
+    n = confs["default"]["flow_size"]
+    full = FlowPrior(frames).set_query(query)(np.array([0, 1]), np.array([0, 1])).numpy()
+    coarse = FlowPrior(frames, out_size=n).set_query(query)(np.array([0, 1]), np.array([0, 1])).numpy()
+    assert coarse.shape == (2, 2, n, n) and full.shape == (2, 2, SIZE, SIZE)
+    pooled = full.reshape(2, 2, n, SIZE // n, n, SIZE // n).mean((3, 5)) / (SIZE / n)
+    err = np.abs(pooled - coarse)[..., 2:-2, 2:-2]  # (bilinear up, then area down, is not exactly identity)
+    assert np.percentile(err, 99) < 0.05 and err.max() < 1
+
+
+def test_a_half_resolution_residual_model_takes_priors_of_any_size():
+    torch.manual_seed(0)
+    net = VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64),
+                  HeadConf(prior_flow=True, pixel_residual=True, residual_scale=2, decoder_widths=(32, 16, 8))).eval()
+    assert net.flow_size(64) == 32
+    rng = np.random.default_rng(0)
+    ref = rng.integers(0, 256, (4, 64, 64, 3), dtype=np.uint8)
+    query = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    for side in (64, 32):  # the frames' pixels, or the model's own 32² flow grid (in its pixels)
+        shift = torch.zeros(1, 2, side, side)
+        shift[:, 0], shift[:, 1] = 17.0 * side / 64, -9.0 * side / 64
+        with torch.no_grad():
+            out = net(transforms.to_tensor(ref), transforms.to_tensor(query),
+                      lambda q, r, shift=shift: shift.expand(len(q), -1, -1, -1))
+        assert out.logits.shape == (2, 1, 64, 64)
+        assert torch.allclose(out.prior[:, 0], torch.full_like(out.prior[:, 0], 17 / 8))
+        assert torch.allclose(out.prior[:, 1], torch.full_like(out.prior[:, 1], -9 / 8))
+    with pytest.raises(ValueError, match="residual_scale"):
+        VSCDNet(SmallConvEncoder(embed_dim=32, widths=(8, 16, 32), input_size=64), HeadConf(residual_scale=3))
+
+
+def test_the_prior_records_which_pairs_a_homography_aligned():
+    frame = textured(1)
+    prior = FlowPrior(frame[None]).set_query(np.stack([frame, np.zeros_like(frame)]))  # the second: no features
+    prior(np.array([0, 1]), np.array([0, 0]))
+    assert prior.reliable == {(0, 0): True, (1, 0): False}
+    assert prior.set_query(frame[None]).reliable == {}  # a new query set forgets the old pairs

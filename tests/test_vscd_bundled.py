@@ -65,3 +65,46 @@ def test_real_dev_protocol_scores_same_and_cross_view(tmp_path, capsys, real_dat
         assert row["same_view"]["reference_frames"] == sweep and row["cross_view"]["reference_frames"] == sweep - 1
         assert 0 <= row["cross_view"]["f1"] <= 1 and 0 <= row["same_view"]["false_alarm_share"] < 1
     assert len(list((tmp_path / "ov").glob("*_cross_view.png"))) == 4
+
+
+def test_bfloat16_and_float32_predictions_agree():
+    """The predictor's bfloat16 path (autocast, channels-last, the encoder as torch convolutions) gives
+    the float32 masks up to a few boundary pixels."""
+    import pytest
+
+    from vscd_model.build import mask_settings
+    from vscd_model.postprocess import binarize
+
+    _, ref = read_keyframes(EXAMPLE / "reference.mp4", 8)
+    _, query = read_keyframes(EXAMPLE / "query.mp4", 8)
+    runs = {}
+    for precision in ("float32", "bfloat16"):
+        model, info = load_model("bundled")
+        predictor = VSCDPredictor(model, precision=precision)
+        assert predictor.bfloat16 == (precision == "bfloat16")
+        runs[precision] = predictor.predict(ref, query)
+    a, b = runs["float32"], runs["bfloat16"]
+    # the encoder's bfloat16 tokens move P_frame a little: the same anchors, near-ties may swap places
+    assert [c[0] for c in a.candidates] == [c[0] for c in b.candidates]
+    assert np.abs(a.matching - b.matching).max() < 0.01
+    assert all(0 <= n <= len(c) for n, c in zip(a.aligned, a.candidates))
+    assert sum(a.aligned) > 0  # the example's textured rooms: the prior aligns some candidates by a homography
+    assert np.abs(a.probs - b.probs).mean() < 0.001
+    threshold, min_area = mask_settings(info)
+    masks = [(binarize(p, threshold, min_area), binarize(q, threshold, min_area)) for p, q in zip(a.probs, b.probs)]
+    assert np.mean([(m != n).mean() for m, n in masks]) < 0.001
+    assert sum(m.sum() for m, _ in masks) > 0  # there is change to agree on
+    with pytest.raises(ValueError, match="precision"):
+        VSCDPredictor(model, precision="float16")
+
+
+def test_predict_says_which_keyframes_no_reference_could_be_aligned(tmp_path, capsys):
+    from annotator.cli import main as cli
+
+    out = tmp_path / "pred"
+    assert cli(["-q", "predict", "--ref", str(EXAMPLE / "reference.mp4"), "--query", str(EXAMPLE / "query.mp4"),
+                "--out", str(out), "--keyframes", "12"]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = json.loads((out / "predictions.json").read_text())["frames"]
+    assert all(0 <= r["aligned_candidates"] <= len(r["reference_candidates"]) for r in rows)
+    assert printed["unaligned_keyframes"] == [r["frame"] for r in rows if r["aligned_candidates"] == 0]

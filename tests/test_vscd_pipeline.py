@@ -206,6 +206,19 @@ def test_frozen_segmenter_encoder_is_the_segmenters_own_and_trains_from_cached_t
     assert np.allclose(enc(x).numpy(), reference[:, :128], atol=1e-4)  # the semantic stride-16 channels
     assert SegmenterEncoder(tmp_path / "enc.onnx", input_size=64,
                             scale=2)(torch.randn(3, 3, 64, 64)).shape == (3, 128, 8, 8)
+    # under bfloat16 autocast the same graph runs as torch convolutions: float32 torch equals onnxruntime
+    import onnx
+
+    from vscd_model.modeling.segmenter_encoder import ConvGraph
+
+    graph = enc._torch_graph()
+    with torch.no_grad():
+        assert torch.allclose(graph(torch.from_numpy(big)), enc(x), atol=1e-4)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            tokens = enc(x)
+    assert tokens.dtype == torch.float32 and (tokens - enc(x)).abs().max() < 0.05 * enc(x).abs().max()
+    with pytest.raises(ValueError, match="Conv/Relu/Add"):  # the whole encoder has two outputs and other operators
+        ConvGraph(onnx.load(str(BUNDLED_DIR / "encoder.onnx")))
 
     info = train.main(train.confs["smoke-segmenter"], tmp_path / "model", tmp_path / "cache", progress=False)
     assert (tmp_path / "model" / "encoder.onnx").is_file()

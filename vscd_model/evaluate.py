@@ -79,7 +79,7 @@ def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool 
 
 
 def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cache: Path, keyframes: int = 32,
-         progress: bool = True) -> dict:
+         progress: bool = True, precision: str = "auto") -> dict:
     net, info = load_model(model)  # a wrong --model is reported before any generating
     check_held_out(model, seed, pairs)
     test = generate.main(generate.make_conf(preset), work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed,
@@ -88,7 +88,7 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
     tuned = tune_baseline(val, keyframes, work / f"val-{preset}", progress)
     pred_root = work / "pred" / f"{preset}-{seed}"
     threshold, min_area = mask_settings(info)
-    predictor = VSCDPredictor(net)
+    predictor = VSCDPredictor(net, precision=precision)
     base = ImageDifferenceBaseline({"threshold": tuned["threshold"], "min_area": tuned["min_area"]})
     names = {name: f"m{i}" for i, name in enumerate([*ABLATIONS, BASELINE])}
     for pair in tqdm(test, desc=f"eval {preset}", disable=not progress):
@@ -109,6 +109,7 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
                              strata=res["strata"])
     best_base = methods[BASELINE]["f1"]
     return {"preset": preset, "seed": seed, "pairs": len(test), "keyframes": keyframes, "model": str(model),
+            "precision": "bfloat16" if predictor.bfloat16 else "float32",
             "model_calibration": {"threshold": threshold, "min_area": min_area},
             "baseline_calibration": {"threshold": tuned["threshold"], "min_area": tuned["min_area"]},
             "methods": methods, "best_baseline": BASELINE,
@@ -127,7 +128,8 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlays: Path | None = None) -> dict:
+def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlays: Path | None = None,
+                  precision: str = "auto") -> dict:
     """The dev protocol on real revisits (``../shared/data/real``): the query is the whole sweep of
     the masked frame's visit (as a query video's keyframes), the reference the room's scene1 sweep,
     and every frame with masked changes (``obchange_masks/objects.json``: the union of its objects
@@ -141,7 +143,7 @@ def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlay
         raise InputError(f"{masks_dir}: no objects.json; pass the obchange_masks folder of the real data")
     net, info = load_model(model)
     threshold, min_area = mask_settings(info)
-    predictor = VSCDPredictor(net)
+    predictor = VSCDPredictor(net, precision=precision)
     truth: dict[tuple[str, str, str], np.ndarray] = {}
     for obj in json.loads(objects_json.read_text())["objects"]:
         mask = cv2.imread(str(Path(masks_dir) / obj["mask"]), cv2.IMREAD_GRAYSCALE)
@@ -159,10 +161,10 @@ def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlay
         return [p.name for p in rec.files], [f for _, f in rec.frames(list(range(rec.num_frames)))]
 
     @lru_cache(maxsize=None)
-    def probs(room: str, scene: str, without: str | None) -> np.ndarray:
+    def prediction(room: str, scene: str, without: str | None):
         """The visit's sweep predicted against scene1 (less the frame named ``without``)."""
         names, ref = sweep(room, "scene1")
-        return predictor.predict([f for n, f in zip(names, ref) if n != without], sweep(room, scene)[1]).probs
+        return predictor.predict([f for n, f in zip(names, ref) if n != without], sweep(room, scene)[1])
 
     rows = []
     for (room, scene, frame), gt in sorted(truth.items()):
@@ -174,10 +176,13 @@ def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlay
         query = sweep(room, scene)[1][i]
         row = {"frame": f"{room}/{scene}/{frame}", "changed_share": round(float(gt.mean()), 4)}
         for setting, without in (("same_view", None), ("cross_view", frame)):
-            pred = binarize(probs(room, scene, without)[i], threshold, min_area)
+            out = prediction(room, scene, without)
+            pred = binarize(out.probs[i], threshold, min_area)
             keep = len(ref_names) - (without in ref_names)
             row[setting] = {"f1": round(frame_f1(pred, gt), 4), "reference_frames": keep,
-                            "false_alarm_share": round(float((pred & ~gt).mean()), 4)}
+                            "false_alarm_share": round(float((pred & ~gt).mean()), 4),
+                            "candidates": len(out.candidates[i]),
+                            "aligned_candidates": None if out.aligned is None else out.aligned[i]}
             if overlays is not None:
                 vis = query.astype(np.float32)
                 vis[pred] = 0.5 * vis[pred] + 0.5 * np.array([255, 0, 0])
@@ -189,16 +194,22 @@ def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlay
     summary = {s: {"f1": round(float(np.mean([r[s]["f1"] for r in rows])), 4),
                    "false_alarm_share": round(float(np.mean([r[s]["false_alarm_share"] for r in rows])), 4)}
                for s in ("same_view", "cross_view")}
-    return {"model": str(model), "frames": rows, **summary,
+    return {"model": str(model), "precision": "bfloat16" if predictor.bfloat16 else "float32", "frames": rows,
+            **summary,
             "cross_to_same_view": round(summary["cross_view"]["f1"] / max(summary["same_view"]["f1"], 1e-9), 3)}
 
 
 def real_table(result: dict) -> str:
-    lines = [f"real dev frames, model {result['model']}: frame-wise F1 (share of the frame falsely marked)",
-             f"{'query frame':32s} {'same-view':>18s} {'cross-view':>18s}"]
-    cell = lambda r: f"{r['f1']:.3f} ({100 * r['false_alarm_share']:4.1f} %)"  # noqa: E731
+    lines = [f"real dev frames, model {result['model']}: frame-wise F1 (share of the frame falsely marked) "
+             "[candidates the prior aligned by a homography / candidates]",
+             f"{'query frame':32s} {'same-view':>24s} {'cross-view':>24s}"]
+
+    def cell(r: dict) -> str:
+        aligned = "" if r.get("aligned_candidates") is None else f" [{r['aligned_candidates']}/{r['candidates']}]"
+        return f"{r['f1']:.3f} ({100 * r['false_alarm_share']:4.1f} %){aligned}"
+
     for row in result["frames"]:
-        lines.append(f"{row['frame']:32s} {cell(row['same_view']):>18s} {cell(row['cross_view']):>18s}")
-    lines.append(f"{'mean':32s} {cell(result['same_view']):>18s} {cell(result['cross_view']):>18s}")
+        lines.append(f"{row['frame']:32s} {cell(row['same_view']):>24s} {cell(row['cross_view']):>24s}")
+    lines.append(f"{'mean':32s} {cell(result['same_view']):>24s} {cell(result['cross_view']):>24s}")
     lines.append(f"cross-view / same-view F1: {result['cross_to_same_view']:.2f}")
     return "\n".join(lines)

@@ -3,7 +3,8 @@
 Writes, for every query keyframe, ``OUT/prob/<frame>.png`` (probability × 255) and
 ``OUT/masks/<frame>.png`` (0/255: thresholded, regions under the minimum size dropped, both as
 chosen on validation and stored in model.json; the layout ``annotate score --pred`` reads), and
-``OUT/predictions.json`` (keyframes, best-matched reference frame, candidates, changed share). With
+``OUT/predictions.json`` (keyframes, best-matched reference frame, candidates, how many of them the
+prior flow aligned by a homography — none: the least trustworthy masks —, changed share). With
 ``all_frames`` every other query frame is predicted from its nearest query keyframe's
 candidates. The folder is written under a temporary name and renamed when complete."""
 
@@ -24,7 +25,8 @@ from vscd_model.build import load_model, mask_settings
 from vscd_model.postprocess import binarize
 from vscd_model.predictor import VSCDPredictor
 
-confs = {"default": {"keyframes": 32, "threshold": None, "min_area": None, "chunk": 8, "all_frames_batch": 16}}
+confs = {"default": {"keyframes": 32, "threshold": None, "min_area": None, "chunk": 4, "all_frames_batch": 16,
+                     "precision": "auto"}}
 # threshold / min_area None: the model's own, chosen on validation (model.json)
 
 
@@ -35,6 +37,7 @@ class PairPrediction:
     probs: np.ndarray   # (len(query_frames), H, W)
     best_ref: list[int]
     candidates: list[list[int]]
+    aligned: list[int] | None  # per query keyframe: candidates the prior aligned by a homography (None: no prior)
 
 
 def read_keyframes(path: Path, count: int, frames: list[int] | None = None) -> tuple[list[int], list[np.ndarray]]:
@@ -56,7 +59,7 @@ def predict_pair(predictor: VSCDPredictor, ref: Path, query: Path, keyframes: in
         pred = predictor.predict(ref_frames, q_frames, bar)
     best = [ref_idx[int(s)] for s in pred.matching.argmax(1)]
     cands = [[ref_idx[s] for s in c] for c in pred.candidates]
-    return PairPrediction(q_idx, ref_idx, pred.probs, best, cands)
+    return PairPrediction(q_idx, ref_idx, pred.probs, best, cands, pred.aligned)
 
 
 def _write_frame(out: Path, frame: int, prob: np.ndarray, threshold: float, min_area: float) -> float:
@@ -74,15 +77,16 @@ def main(conf: dict, ref: Path, query: Path, out: Path, model: str | Path = "bun
     threshold, min_area = mask_settings(info)
     threshold = threshold if conf["threshold"] is None else conf["threshold"]
     min_area = min_area if conf["min_area"] is None else conf["min_area"]
-    predictor = VSCDPredictor(net, conf["chunk"])
+    predictor = VSCDPredictor(net, conf["chunk"], conf["precision"])
     pred = predict_pair(predictor, Path(ref), Path(query), conf["keyframes"], progress=progress)
     rows = {}
     with atomic_dir(Path(out), "predict", force) as tmp:
         (tmp / "prob").mkdir()
         (tmp / "masks").mkdir()
-        for f, p, b, c in zip(pred.query_frames, pred.probs, pred.best_ref, pred.candidates):
+        aligned = pred.aligned or [None] * len(pred.query_frames)
+        for f, p, b, c, a in zip(pred.query_frames, pred.probs, pred.best_ref, pred.candidates, aligned):
             rows[f] = {"frame": f, "keyframe": True, "changed_share": _write_frame(tmp, f, p, threshold, min_area),
-                       "best_reference_frame": b, "reference_candidates": c}
+                       "best_reference_frame": b, "reference_candidates": c, "aligned_candidates": a}
         if all_frames:
             rec = open_recording(Path(query))
             keys = np.array(pred.query_frames)

@@ -3,7 +3,11 @@
 Owns preprocessing (``transforms``) and keeps the last keyframe pass (reference tokens and
 frames, their prepared prior flow, P_frame, candidate sets) so that other query frames can be
 predicted from their nearest query keyframe's candidates without redoing stage 1. Stages 2-3
-run in chunks of query frames to bound memory."""
+run in chunks of query frames to bound memory. Where the CPU computes bfloat16 in hardware
+(AVX512-BF16 / AMX) the encoder and stages 2-3 run under bfloat16 autocast with channels-last
+convolutions (the decoder is 5× faster than in float32; masks differ from float32's on about one
+pixel in 10⁴); the correlation, fusion weights and residual stay float32 either way. ``precision``
+"float32" turns it off."""
 
 from __future__ import annotations
 
@@ -22,31 +26,49 @@ class KeyframePrediction:
     probs: np.ndarray               # (T_q, H, W) float32 change probability per query keyframe
     matching: np.ndarray            # (T_q, T_r) P_frame
     candidates: list[list[int]]     # S_t as reference keyframe positions, anchor first
+    aligned: list[int] | None = None  # per query keyframe: its candidates the prior aligned by a homography
+
+
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 arithmetic in hardware (elsewhere oneDNN emulates it, slowly)."""
+    cpu = torch.cpu
+    return any(getattr(cpu, name, lambda: False)() for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
 
 
 class VSCDPredictor:
-    def __init__(self, model: VSCDNet, chunk: int = 8):
+    def __init__(self, model: VSCDNet, chunk: int = 4, precision: str = "auto"):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.model, self.chunk = model.eval(), chunk
+        self.bfloat16 = precision == "bfloat16" or (precision == "auto" and native_bfloat16())
+        if self.bfloat16:
+            self.model.to(memory_format=torch.channels_last)  # oneDNN's fast layout for bfloat16 convolutions
         self.size = model.encoder.input_size
         self._ref_tokens = self._ref_images = self._prior = self._matching = self._candidates = None
 
-    def _encode(self, frames: np.ndarray, progress=None) -> torch.Tensor:
+    def _encode(self, images: torch.Tensor, progress=None) -> torch.Tensor:
         out = []
-        for i in range(0, len(frames), self.chunk):
-            out.append(self.model.encode(transforms.to_tensor(frames[i:i + self.chunk])))
+        for i in range(0, len(images), self.chunk):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bfloat16):
+                out.append(self.model.encode(images[i:i + self.chunk]).float())
             if progress is not None:
-                progress.update(len(frames[i:i + self.chunk]))
+                progress.update(len(images[i:i + self.chunk]))
         return torch.cat(out)
 
-    def _decode(self, tokens_query, query, candidates, matching, frame_size, progress=None) -> np.ndarray:
+    def _decode(self, tokens_query, query, query_images, candidates, matching, frame_size,
+                progress=None) -> np.ndarray:
         probs = []
         prior = self._prior.set_query(query) if self._prior is not None else None
         for i in range(0, len(query), self.chunk):
             sl = slice(i, i + self.chunk)
             chunk_prior = None if prior is None else (lambda q, r, i=i: prior(q + i, r))
-            logits = self.model.change_logits(tokens_query[sl], self._ref_tokens, transforms.to_tensor(query[sl]),
-                                              candidates[sl], matching[sl], self._ref_images, chunk_prior)
-            for p in torch.sigmoid(logits[:, 0]).numpy():
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bfloat16):
+                logits = self.model.change_logits(tokens_query[sl], self._ref_tokens, query_images[sl],
+                                                  candidates[sl], matching[sl], self._ref_images, chunk_prior)
+            for p in torch.sigmoid(logits[:, 0].float()).numpy():
                 probs.append(transforms.to_frame_size(p, frame_size))
             if progress is not None:
                 progress.update(len(query[sl]))
@@ -59,14 +81,16 @@ class VSCDPredictor:
         frame_size = query_frames[0].shape[1::-1]
         ref = transforms.resize_frames(ref_frames, self.size)
         query = transforms.resize_frames(query_frames, self.size)
-        self._ref_tokens = self._encode(ref, progress)
-        self._ref_images = transforms.to_tensor(ref)
-        self._prior = FlowPrior(ref) if self.model.conf.prior_flow else None
-        tokens_query = self._encode(query, progress)
+        self._ref_images, query_images = transforms.to_tensor(ref), transforms.to_tensor(query)
+        self._ref_tokens = self._encode(self._ref_images, progress)
+        self._prior = FlowPrior(ref, out_size=self.model.flow_size(self.size)) if self.model.conf.prior_flow else None
+        tokens_query = self._encode(query_images, progress)
         _, P, cands = self.model.match(tokens_query, self._ref_tokens)
         self._matching, self._candidates = P, cands
-        probs = self._decode(tokens_query, query, cands, P, frame_size, progress)
-        return KeyframePrediction(probs, P.numpy(), cands)
+        probs = self._decode(tokens_query, query, query_images, cands, P, frame_size, progress)
+        aligned = (None if self._prior is None else
+                   [sum(self._prior.reliable.get((q, r), False) for r in cand) for q, cand in enumerate(cands)])
+        return KeyframePrediction(probs, P.numpy(), cands, aligned)
 
     @torch.inference_mode()
     def predict_from_keyframes(self, query_frames: list[np.ndarray], nearest: list[int]) -> np.ndarray:
@@ -75,6 +99,6 @@ class VSCDPredictor:
         if self._ref_tokens is None:
             raise RuntimeError("call predict() on the keyframes first")
         query = transforms.resize_frames(query_frames, self.size)
-        tokens = self._encode(query)
-        return self._decode(tokens, query, [self._candidates[k] for k in nearest], self._matching[nearest],
-                            query_frames[0].shape[1::-1])
+        images = transforms.to_tensor(query)
+        return self._decode(self._encode(images), query, images, [self._candidates[k] for k in nearest],
+                            self._matching[nearest], query_frames[0].shape[1::-1])

@@ -46,19 +46,21 @@ class FlowPrior:
     pairs are worked on by ``workers`` threads, each with its own OpenCV objects; every result
     depends on its own inputs only, so it is the same with any number of workers."""
 
-    def __init__(self, ref_frames: np.ndarray, conf: dict | None = None):
+    def __init__(self, ref_frames: np.ndarray, conf: dict | None = None, out_size: int | None = None):
         self.conf = dict(confs["default"], **(conf or {}))
         if ref_frames.ndim != 4 or ref_frames.shape[1] != ref_frames.shape[2]:
             raise ValueError(f"FlowPrior expects the model's square frames (T, S, S, 3), got {ref_frames.shape}")
         self.size = int(ref_frames.shape[1])
+        self.out_size = out_size or self.size  # flows are returned on this grid, in its pixels
         self._local = threading.local()
         self.ref = self._map(self._prepare, list(ref_frames))
         self.query: list[PreparedFrame] = []
+        self.reliable: dict[tuple[int, int], bool] = {}  # (query, reference) → a homography was found for its flow
 
     def set_query(self, query_frames: np.ndarray) -> "FlowPrior":
         if query_frames.shape[1:3] != (self.size, self.size):
             raise ValueError(f"query frames {query_frames.shape[1:3]} differ from the reference frames' {self.size}²")
-        self.query = self._map(self._prepare, list(query_frames))
+        self.query, self.reliable = self._map(self._prepare, list(query_frames)), {}
         return self
 
     def _map(self, fn, items: list) -> list:
@@ -92,9 +94,10 @@ class FlowPrior:
         return warp.H if warp.reliable else None
 
     def flow(self, q: int, r: int) -> np.ndarray:
-        """(size, size, 2) pixel flow from query frame q to reference frame r."""
+        """(out_size, out_size, 2) pixel flow from query frame q to reference frame r."""
         n = self.conf["flow_size"]
         H = self.homography(q, r)
+        self.reliable[(q, r)] = H is not None
         init = np.zeros((n, n, 2), np.float32)
         if H is not None:
             s = np.diag([n / self.size, n / self.size, 1.0])
@@ -103,9 +106,11 @@ class FlowPrior:
             grid = np.stack([xs, ys], -1).reshape(-1, 2)
             init = (warp_points(Hs, grid) - grid).reshape(n, n, 2).astype(np.float32)
         flow = self._tools().dis.calc(self.query[q].grey, self.ref[r].grey, init)
-        return cv2.resize(flow, (self.size, self.size), interpolation=cv2.INTER_LINEAR) * (self.size / n)
+        if self.out_size == n:
+            return flow
+        return cv2.resize(flow, (self.out_size,) * 2, interpolation=cv2.INTER_LINEAR) * (self.out_size / n)
 
     def __call__(self, query_index, ref_index) -> torch.Tensor:
-        """(N, 2, size, size) pixel flows for the pairs (query_index[i], ref_index[i])."""
+        """(N, 2, out_size, out_size) pixel flows for the pairs (query_index[i], ref_index[i])."""
         flows = self._map(lambda qr: self.flow(*qr), [(int(q), int(r)) for q, r in zip(query_index, ref_index)])
         return torch.from_numpy(np.stack(flows).transpose(0, 3, 1, 2).copy())

@@ -119,7 +119,8 @@ def alignment_loss(matching: torch.Tensor, overlap: torch.Tensor) -> torch.Tenso
 
 def forward(model, s: data.Sample):
     """The model on a sample, from its cached tokens when it has them."""
-    prior = FlowPrior(s.ref).set_query(s.query) if model.conf.prior_flow else None
+    prior = (FlowPrior(s.ref, out_size=model.flow_size(s.ref.shape[1])).set_query(s.query) if model.conf.prior_flow
+             else None)
     if s.ref_tokens is not None:
         return model.forward_tokens(torch.from_numpy(s.ref_tokens).float(), torch.from_numpy(s.query_tokens).float(),
                                     transforms.to_tensor(s.query), transforms.to_tensor(s.ref), prior)

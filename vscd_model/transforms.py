@@ -12,6 +12,8 @@ import torch
 
 from annotator.segment.transforms import SAM_MEAN, SAM_STD
 
+_MEAN, _STD = (torch.tensor(v, dtype=torch.float32).view(1, 3, 1, 1) for v in (SAM_MEAN, SAM_STD))
+
 
 def resize_frames(frames, size: int) -> np.ndarray:
     """RGB uint8 frames (any sizes) → (T, size, size, 3) uint8."""
@@ -25,8 +27,8 @@ def resize_masks(masks, size: int) -> np.ndarray:
 
 def to_tensor(frames: np.ndarray) -> torch.Tensor:
     """(T, S, S, 3) uint8 → (T, 3, S, S) normalised float32."""
-    x = (frames.astype(np.float32) - SAM_MEAN) / SAM_STD
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
+    return ((x - _MEAN) / _STD).contiguous()
 
 
 def to_frame_size(prob: np.ndarray, size: tuple[int, int]) -> np.ndarray:

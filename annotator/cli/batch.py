@@ -210,6 +210,7 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
     p.add_argument("--out", type=Path, help="keep the predictions here (one sub-folder per pair)")
     opt.add_keyframes(p)
+    opt.add_precision(p)
     p.add_argument("--resolution", type=opt.resolution, default=1024,
                    help="score at this resolution (the paper's 1024; 0 = native)")
     opt.add_json(p)

@@ -12,11 +12,12 @@ from annotator.errors import InputError
 
 
 def predict_conf(args) -> dict:
-    """The prediction settings of ``--keyframes`` (and ``--threshold`` / ``--min-area`` where the command has them)."""
+    """The prediction settings of ``--keyframes`` and ``--precision`` (and ``--threshold`` / ``--min-area`` where
+    the command has them)."""
     from vscd_model import predict
 
-    return dict(predict.confs["default"], keyframes=args.keyframes, threshold=getattr(args, "threshold", None),
-                min_area=getattr(args, "min_area", None))
+    return dict(predict.confs["default"], keyframes=args.keyframes, precision=args.precision,
+                threshold=getattr(args, "threshold", None), min_area=getattr(args, "min_area", None))
 
 
 def cmd_predict(args) -> None:
@@ -31,7 +32,12 @@ def cmd_predict(args) -> None:
     changed = sum(f["changed_share"] > 0 for f in frames)
     print(f"{len(frames)} query frames predicted ({len(set(res['query_keyframes']))} keyframes), "
           f"{changed} with change; wrote {args.out}/masks, {args.out}/prob, {args.out}/predictions.json")
+    unaligned = [f["frame"] for f in frames if f.get("aligned_candidates") == 0]
+    if unaligned:
+        print(f"{len(unaligned)} keyframes have no reference frame the prior flow could align (no homography; "
+              f"their masks are the least trustworthy): {unaligned[:10]}{' ...' if len(unaligned) > 10 else ''}")
     print(json.dumps({"out": str(args.out), "frames": len(frames), "frames_with_change": changed,
+                      "unaligned_keyframes": unaligned,
                       "query_keyframes": res["query_keyframes"], "reference_keyframes": res["reference_keyframes"]}))
 
 
@@ -91,14 +97,14 @@ def cmd_eval_model(args) -> None:
         if args.overlays:
             opt.check_output(args.overlays, [args.real, args.real_images])
         result = evaluate.evaluate_real(args.model, args.real / "obchange_masks", args.real_images or
-                                        args.real / "obchange", args.overlays)
+                                        args.real / "obchange", args.overlays, args.precision)
         if not args.json:
             print(evaluate.real_table(result))
         print(json.dumps(result))
         return
     with opt.work_folder(args.work) as work:
         result = evaluate.main(args.model, args.preset, args.seed, args.pairs, work, args.cache,
-                               args.keyframes, progress=not args.quiet)
+                               args.keyframes, progress=not args.quiet, precision=args.precision)
     if not args.json:
         print(evaluate.table(result))
     print(json.dumps(result))
@@ -114,7 +120,7 @@ def cmd_bench_model(args) -> None:
         (pair,) = generate.main(generate.make_conf(args.preset), work, pairs=1, seed=args.seed,
                                 progress=not args.quiet)
         res = benchmark.main(args.model, pair / "reference.mp4", pair / "query.mp4", args.keyframes, args.repeats,
-                             args.threads)
+                             args.threads, args.precision)
     print(benchmark.table(res))
     print(json.dumps(res))
 
@@ -133,6 +139,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
     p.add_argument("--ref", type=Path, help="reference video or image folder (with --model)")
     p.add_argument("--query", type=Path, help="query video or image folder (with --model)")
     opt.add_keyframes(p, help="keyframes per video (with --model)")
+    opt.add_precision(p)
     p.add_argument("--out", type=Path, help="keep the predictions made with --model here")
     p.add_argument("--resolution", type=opt.resolution, default=1024,
                    help="score at RxR as the paper does (default 1024; 0 = native)")
@@ -152,6 +159,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
                    help="output folder: new, empty, or an earlier prediction (replaced when complete)")
     p.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
     opt.add_keyframes(p)
+    opt.add_precision(p)
     p.add_argument("--threshold", type=opt.PROBABILITY,
                    help="mask = probability >= threshold, 0..1 (default: the model's, from validation)")
     p.add_argument("--min-area", type=opt.SHARE,
@@ -187,6 +195,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
                         "(e.g. ../shared/data/real)")
     e.add_argument("--real-images", type=Path, help="the ObChange rooms (default: REAL/obchange)")
     e.add_argument("--overlays", type=Path, help="with --real: save each frame's prediction overlays here")
+    opt.add_precision(e)
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_model)
 
@@ -197,5 +206,6 @@ def add_commands(sub, train, evaluate, bench) -> None:
     opt.add_seed(b)
     b.add_argument("--repeats", type=opt.integer(1, 1000), default=3)
     b.add_argument("--threads", type=opt.integer(1, 256), default=2)
+    opt.add_precision(b)
     b.add_argument("--work", type=Path, help="keep the generated pair here")
     b.set_defaults(func=cmd_bench_model)

@@ -174,6 +174,12 @@ def add_keyframes(p: argparse.ArgumentParser, help: str = "keyframes per video, 
     p.add_argument("--keyframes", type=COUNT, default=32, help=f"{help}; at most every frame once (default 32)")
 
 
+def add_precision(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--precision", choices=["auto", "float32", "bfloat16"], default="auto",
+                   help="VSCDNet's arithmetic: auto = bfloat16 where the CPU has it in hardware (AVX512-BF16/AMX; "
+                        "2x faster, F1 within a thousandth), else float32")
+
+
 def add_json(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print only the JSON line")
 

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """(N, 1, h, w) cosine similarity over the channels: F.cosine_similarity's value, written out as
+    sums because that function is 3-5× slower on CPU at these sizes. The clamp comes before the
+    square root, so that a zero vector (a token warped from outside the frame) has a finite gradient."""
+    norms = (a.square().sum(1, keepdim=True) * b.square().sum(1, keepdim=True)).clamp_min(eps * eps).sqrt()
+    return (a * b).sum(1, keepdim=True) / norms
 
 
 class ChangeHead(nn.Module):
@@ -17,6 +24,6 @@ class ChangeHead(nn.Module):
                                   nn.Conv2d(out, out, 3, padding=1), nn.ReLU(inplace=True))
 
     def forward(self, eq: torch.Tensor, er_warped: torch.Tensor) -> torch.Tensor:
-        cos = F.cosine_similarity(eq.float(), er_warped.float(), dim=1, eps=1e-6)[:, None].to(eq.dtype)
+        cos = cosine(eq.float(), er_warped.float()).to(eq.dtype)
         fq, fr = self.reduce(eq), self.reduce(er_warped)
         return self.fuse(torch.cat([fq, fr, cos, fr - fq], 1))

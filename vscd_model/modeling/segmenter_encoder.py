@@ -3,8 +3,10 @@
 This mirrors the paper (a frozen SAM-ViT; here the SAM-contract CNN the project trains on its own
 generated frames, ``annotate train segmenter``). Its stride-16 semantic branch is cut out of the
 segmenter's ONNX encoder with resizable input (``make_resizable``, done once by training and
-shipped in the model folder) and run by onnxruntime at ``scale`` × the model's input size, so the
-tokens sit at stride 16 / scale of the model's input (8 for scale 2)."""
+shipped in the model folder) and run at ``scale`` × the model's input size, so the tokens sit at
+stride 16 / scale of the model's input (8 for scale 2). In float32 onnxruntime runs it; under
+bfloat16 autocast (``VSCDPredictor`` on CPUs with bfloat16 hardware) the same graph runs as torch
+convolutions, channels-last, 1.5-2× faster than onnxruntime's float32 (``ConvGraph``)."""
 
 from __future__ import annotations
 
@@ -39,6 +41,53 @@ def make_resizable(segmenter_encoder: Path, out: Path) -> None:
         onnx.save(sub, str(tmp))
 
 
+class ConvGraph(nn.Module):
+    """An ONNX graph made only of 2-D Conv, Relu, Add and Identity nodes (the cut encoder is one) as
+    torch modules, so that it can run in bfloat16 on oneDNN. (The onnx2torch package would do this, but it
+    requires torchvision, whose wheels pull a CUDA build of torch.) Refuses any other graph."""
+
+    OPS = {"Conv", "Relu", "Add", "Identity"}
+
+    def __init__(self, model):
+        super().__init__()
+        from onnx import numpy_helper
+
+        graph = model.graph
+        other = sorted({n.op_type for n in graph.node} - self.OPS)
+        if other or len(graph.input) != 1 or len(graph.output) != 1:
+            raise ValueError(f"not a Conv/Relu/Add graph with one input and output (has {other or 'several inputs'})")
+        weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in graph.initializer}
+        self.input, self.output, self.steps, convs = graph.input[0].name, graph.output[0].name, [], []
+        for node in graph.node:
+            if node.op_type == "Identity" and node.input[0] in weights:  # an alias of a weight
+                weights[node.output[0]] = weights[node.input[0]]
+            elif node.op_type == "Conv":
+                a = {x.name: list(x.ints) if x.ints else x.i for x in node.attribute}
+                pads = a.get("pads", [0, 0, 0, 0])
+                if pads[:2] != pads[2:] or a.get("auto_pad"):
+                    raise ValueError(f"Conv {node.name}: asymmetric or automatic padding")
+                w = weights[node.input[1]]
+                conv = nn.Conv2d(w.shape[1] * a.get("group", 1), w.shape[0], tuple(w.shape[2:]),
+                                 tuple(a.get("strides", [1, 1])), tuple(pads[:2]), tuple(a.get("dilations", [1, 1])),
+                                 a.get("group", 1), bias=len(node.input) > 2)
+                conv.weight.data.copy_(w)
+                if conv.bias is not None:
+                    conv.bias.data.copy_(weights[node.input[2]])
+                self.steps.append((len(convs), [node.input[0]], node.output[0]))
+                convs.append(conv)
+            else:
+                self.steps.append((node.op_type, list(node.input), node.output[0]))
+        self.convs = nn.ModuleList(convs).requires_grad_(False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        values = {self.input: x}
+        for op, inputs, output in self.steps:
+            args = [values[i] for i in inputs]
+            values[output] = (self.convs[op](args[0]) if isinstance(op, int) else torch.relu(args[0]) if op == "Relu"
+                              else args[0] + args[1] if op == "Add" else args[0])
+        return values[self.output]
+
+
 class SegmenterEncoder(nn.Module):
     """(B, 3, S, S) normalised images → (B, 128, S·scale/16, S·scale/16) frozen tokens."""
 
@@ -59,15 +108,31 @@ class SegmenterEncoder(nn.Module):
             raise InputError(f"{onnx_path}: not a VSCDNet frame encoder (expects one (B, 3, H, W) input and one "
                              f"(B, {self.embed_dim}, h, w) output; has {got}); pass the model folder "
                              "'annotate train model' wrote")
-        self.input_name = inputs[0].name
+        self.input_name, self.onnx_path, self._graph = inputs[0].name, Path(onnx_path), None
+
+    def _torch_graph(self) -> ConvGraph | None:
+        """The graph as torch modules (built on first use, None where the graph has other operators)."""
+        if self._graph is None:
+            import onnx
+
+            try:
+                self._graph = ConvGraph(onnx.load(str(self.onnx_path))).eval().to(memory_format=torch.channels_last)
+            except ValueError:
+                self._graph = False
+        return self._graph or None
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         size = self.input_size * self.scale
+        bfloat16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        graph = self._torch_graph() if bfloat16 else None
         out = []
         with torch.no_grad():
             for i in range(0, len(images), self.batch):
                 x = F.interpolate(images[i:i + self.batch].float(), size=(size, size), mode="bilinear",
                                   align_corners=False)
-                (tokens,) = self.session.run(None, {self.input_name: np.ascontiguousarray(x.numpy())})
-                out.append(torch.from_numpy(tokens))
+                if graph is not None:
+                    out.append(graph(x.contiguous(memory_format=torch.channels_last)).float().contiguous())
+                else:
+                    (tokens,) = self.session.run(None, {self.input_name: np.ascontiguousarray(x.numpy())})
+                    out.append(torch.from_numpy(tokens))
         return torch.cat(out)

@@ -19,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from vscd_model.modeling.candidates import CandidateConf, candidate_sets
@@ -53,6 +54,7 @@ class HeadConf:
     change_reduced: int = 32
     change_channels: int = 64
     pixel_residual: bool = False    # an extension: the decoder also sees the flow-warped reference pixels
+    residual_scale: int = 1         # the pixel flow and residual at 1/n of the input size (2: 4× less work)
     decoder_widths: tuple[int, ...] | None = None   # None: halve the channels at each ×2 step
     match_channels: int = 0         # 0: correlate the encoder's tokens (the paper); n: a learned n-d projection
     candidates: CandidateConf = field(default_factory=CandidateConf)
@@ -79,7 +81,8 @@ class VSCDOutput:
     prior: torch.Tensor | None = None  # the prior flow it refines, token units (with ``prior_flow``)
 
 
-# (query positions, reference positions) → (N, 2, S, S) pixel flows, e.g. a ``prior_flow.FlowPrior``
+# (query positions, reference positions) → (N, 2, s, s) pixel flows on an s×s grid of the frames (in its pixels;
+# the model's ``flow_size``, else resized), e.g. a ``prior_flow.FlowPrior``
 PriorFn = Callable[[np.ndarray, np.ndarray], torch.Tensor]
 
 
@@ -87,6 +90,8 @@ class VSCDNet(nn.Module):
     def __init__(self, encoder: nn.Module, conf: HeadConf = HeadConf(), switches: Switches = Switches()):
         super().__init__()
         self.encoder, self.conf, self.switches = encoder, conf, switches
+        if encoder.stride % conf.residual_scale:
+            raise ValueError(f"residual_scale {conf.residual_scale} must divide the token stride {encoder.stride}")
         dim = encoder.embed_dim
         self.alignment = FrameAlignment(dim, conf.heads, conf.frame_temperature)
         self.change_head = ChangeHead(dim, conf.change_reduced, conf.change_channels)
@@ -96,6 +101,10 @@ class VSCDNet(nn.Module):
                            if conf.match_channels else None)
         self.decoder = QueryGuidedDecoder(conf.change_channels, encoder.stride, conf.decoder_widths,
                                           guide_channels=7 if conf.pixel_residual else 3)
+
+    def flow_size(self, input_size: int) -> int:
+        """The side of the pixel flows (and of the pixel residual) for ``input_size``² frames."""
+        return input_size // self.conf.residual_scale
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """(T, 3, S, S) normalised frames → (T, D, S/p, S/p) patch tokens."""
@@ -119,7 +128,9 @@ class VSCDNet(nn.Module):
 
     def _change(self, tokens_query, tokens_ref, query_images, candidates, matching, ref_images, prior):
         c = self.conf
-        stride, size = self.encoder.stride, query_images.shape[-2:]
+        scale = c.residual_scale
+        size = (query_images.shape[-2] // scale, query_images.shape[-1] // scale)  # of the pixel flows
+        stride = self.encoder.stride // scale  # a token's side in those pixels
         qi = torch.tensor([i for i, cand in enumerate(candidates) for _ in cand], device=tokens_query.device)
         si = torch.tensor([s for cand in candidates for s in cand], device=tokens_query.device)
         eq, er = tokens_query[qi], tokens_ref[si]
@@ -132,6 +143,8 @@ class VSCDNet(nn.Module):
             if prior is None:
                 raise ValueError("this model refines a classical prior flow (prior_flow): pass prior=FlowPrior(...)")
             prior_px = prior(qi.cpu().numpy(), si.cpu().numpy()).to(tokens_query.device)
+            if prior_px.shape[-2:] != size:
+                prior_px = to_pixels(prior_px, size, size[-1] / prior_px.shape[-1])
             start = prior_tokens = to_tokens(prior_px, stride)
         elif c.coarse_levels:
             start = coarse_displacement(mq, mr, c.window, c.coarse_levels, c.patch_temperature)
@@ -153,7 +166,10 @@ class VSCDNet(nn.Module):
                 raise ValueError("this model's decoder needs the reference frames (pixel_residual): pass ref_images")
             flow = (to_pixels(disp, size, stride) if prior_px is None
                     else prior_px + to_pixels(disp - prior_tokens, size, stride))
-            residual = pixel_residual(query_images, ref_images, flow, weight, qi, si, c.fusion_eps)
+            q_px, r_px = ((F.avg_pool2d(x.float(), scale) if scale > 1 else x) for x in (query_images, ref_images))
+            residual = pixel_residual(q_px, r_px, flow, weight, qi, si, c.fusion_eps)
+            if scale > 1:
+                residual = F.interpolate(residual, size=query_images.shape[-2:], mode="bilinear", align_corners=False)
             guide = torch.cat([query_images, residual.to(query_images.dtype)], 1)
         return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), guide), disp, prior_tokens
 
