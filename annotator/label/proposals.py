@@ -126,9 +126,12 @@ def candidates(conf: dict, recordings: dict[str, Path], cache: Path, progress: b
     VSCDNet marks on a query frame both what appeared and where something disappeared; an appeared candidate
     gets the mean probability of the auxiliary → query run over its region (high: the place of a disappeared
     object, which the auxiliary recording still shows)."""
+    from vscd_model.predictor import native_bfloat16
+
     runs = {kind: roles for kind, roles in ROLES.items() if all(r in recordings for r in roles)}
+    precision = "bfloat16" if native_bfloat16() else "float32"  # in the key: the two differ slightly
     key = hashlib.sha1(json.dumps([{r: fingerprint(p) for r, p in recordings.items()}, _model_key(conf["model"]),
-                                   conf, sorted(runs)], sort_keys=True).encode()).hexdigest()
+                                   conf, sorted(runs), precision], sort_keys=True).encode()).hexdigest()
     try:
         saved = json.loads(cache.read_text())
         if saved["key"] == key:
@@ -141,7 +144,7 @@ def candidates(conf: dict, recordings: dict[str, Path], cache: Path, progress: b
 
     net, info = load_model(conf["model"])
     threshold, _ = mask_settings(info)
-    predictor = VSCDPredictor(net)
+    predictor = VSCDPredictor(net, precision=precision)
     found = []
     for kind, (ref, query) in runs.items():
         pred = predict_pair(predictor, recordings[ref], recordings[query], conf["keyframes"], progress)
