@@ -160,8 +160,9 @@ def test_discs_are_the_union_of_drawn_circles():
     from annotator.warps.colmap import discs
 
     rng = np.random.default_rng(0)
-    centres = np.concatenate([rng.uniform(-12, 172, (400, 2)) * [1, 0.75], [[2.5, 3.5], [-4.0, 60.0]]])
-    radii = np.concatenate([rng.integers(1, 7, 400), [3, 6]])
+    centres = np.concatenate([rng.uniform(-12, 172, (400, 2)) * [1, 0.75], [[2.5, 3.5], [-4.0, 60.0]],
+                              [[80.0, 60.0], [-150.0, 30.0], [200.0, 200.0]]])
+    radii = np.concatenate([rng.integers(1, 7, 400), [3, 6], [40, 170, 1500]])  # the last: voxels near the camera
     drawn = np.zeros((120, 160), np.uint8)
     for (u, v), r in zip(centres, radii):
         cv2.circle(drawn, (int(round(u)), int(round(v))), int(r), 1, -1)

@@ -359,14 +359,23 @@ def hull_mask(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray
     return out, f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"
 
 
+DILATE_MAX_RADIUS = 32  # larger discs are drawn one by one: a dilation's cost grows with its radius
+
+
 def discs(centres: np.ndarray, radii: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """The union of filled discs (``cv2.circle`` of each radius at each rounded centre) as a (H, W) bool
     mask: centres of one radius are marked on a canvas padded by that radius and dilated by that disc, one
-    dilation per distinct radius instead of one drawing call per disc (a hull projects ~10^4 voxels)."""
+    dilation per distinct radius instead of one drawing call per disc (a hull projects ~10^4 voxels). Discs
+    wider than ``DILATE_MAX_RADIUS`` (voxels close to the camera) are drawn with ``cv2.circle``: dilating by
+    a disc hundreds of pixels wide, on a canvas padded by as much, would take minutes."""
     h, w = shape
-    out = np.zeros(shape, bool)
     xy = np.round(centres).astype(np.int64).reshape(-1, 2)
-    for r in np.unique(radii):
+    radii = np.asarray(radii).reshape(-1)
+    drawn = np.zeros(shape, np.uint8)
+    for (x, y), r in zip(xy[radii > DILATE_MAX_RADIUS], radii[radii > DILATE_MAX_RADIUS]):
+        cv2.circle(drawn, (int(x), int(y)), int(r), 1, -1)
+    out = drawn > 0
+    for r in np.unique(radii[radii <= DILATE_MAX_RADIUS]):
         r = int(r)
         sel = xy[radii == r] + r  # canvas coordinates
         keep = (sel[:, 0] >= 0) & (sel[:, 0] < w + 2 * r) & (sel[:, 1] >= 0) & (sel[:, 1] < h + 2 * r)
