@@ -62,9 +62,9 @@ class ConvGraph(nn.Module):
             if node.op_type == "Identity" and node.input[0] in weights:  # an alias of a weight
                 weights[node.output[0]] = weights[node.input[0]]
             elif node.op_type == "Conv":
-                a = {x.name: list(x.ints) if x.ints else x.i for x in node.attribute}
+                a = {x.name: list(x.ints) if x.ints else x.s.decode() if x.s else x.i for x in node.attribute}
                 pads = a.get("pads", [0, 0, 0, 0])
-                if pads[:2] != pads[2:] or a.get("auto_pad"):
+                if pads[:2] != pads[2:] or a.get("auto_pad", "NOTSET") != "NOTSET":
                     raise ValueError(f"Conv {node.name}: asymmetric or automatic padding")
                 w = weights[node.input[1]]
                 conv = nn.Conv2d(w.shape[1] * a.get("group", 1), w.shape[0], tuple(w.shape[2:]),
