@@ -209,11 +209,13 @@ def test_frozen_segmenter_encoder_is_the_segmenters_own_and_trains_from_cached_t
     # under bfloat16 autocast the same graph runs as torch convolutions: float32 torch equals onnxruntime
     import onnx
 
-    from vscd_model.modeling.segmenter_encoder import ConvGraph
+    from vscd_model.modeling.segmenter_encoder import ConvGraph, fold_upsampling
 
-    graph = enc._torch_graph()
+    graph = enc._torch_graph()  # its first convolution takes the frames themselves (the upsampling folded in)
+    assert enc._folded and graph.convs[0].stride == (2, 2)
+    assert fold_upsampling(torch.nn.Conv2d(3, 8, 3)) is None  # only a 4×4 stride-4 patchifying convolution folds
     with torch.no_grad():
-        assert torch.allclose(graph(torch.from_numpy(big)), enc(x), atol=1e-4)
+        assert torch.allclose(graph(enc._graph_input(x)), enc(x), atol=1e-4)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             tokens = enc(x)
     assert tokens.dtype == torch.float32 and (tokens - enc(x)).abs().max() < 0.05 * enc(x).abs().max()

@@ -6,7 +6,8 @@ segmenter's ONNX encoder with resizable input (``make_resizable``, done once by 
 shipped in the model folder) and run at ``scale`` × the model's input size, so the tokens sit at
 stride 16 / scale of the model's input (8 for scale 2). In float32 onnxruntime runs it; under
 bfloat16 autocast (``VSCDPredictor`` on CPUs with bfloat16 hardware) the same graph runs as torch
-convolutions, channels-last, 1.5-2× faster than onnxruntime's float32 (``ConvGraph``)."""
+convolutions, channels-last (``ConvGraph``), with the 2× upsampling folded into its first
+convolution (``fold_upsampling``): 3× faster than onnxruntime's float32."""
 
 from __future__ import annotations
 
@@ -88,6 +89,24 @@ class ConvGraph(nn.Module):
         return values[self.output]
 
 
+# bilinear ×2 upsampling (align_corners=False, edges clamped) in 1-D: the 4 upsampled pixels under a
+# stride-4 window are these mixes of the 4 edge-padded input pixels under a stride-2 window
+_UPSAMPLE_2X = torch.tensor([[0.25, 0.75, 0, 0], [0, 0.75, 0.25, 0], [0, 0.25, 0.75, 0], [0, 0, 0.75, 0.25]])
+
+
+def fold_upsampling(conv: nn.Conv2d) -> nn.Conv2d | None:
+    """A 4×4 stride-4 patchifying convolution of a bilinearly 2×-upsampled image, as one 4×4 stride-2
+    convolution of the image padded by one edge pixel (the same values up to rounding, a quarter of the
+    input); None for any other convolution."""
+    if (conv.kernel_size, conv.stride, conv.padding, conv.dilation, conv.groups) != ((4, 4), (4, 4), (0, 0), (1, 1), 1):
+        return None
+    folded = nn.Conv2d(conv.in_channels, conv.out_channels, 4, 2, bias=conv.bias is not None)
+    folded.weight.data.copy_(torch.einsum("ocyx,yY,xX->ocYX", conv.weight.data.float(), _UPSAMPLE_2X, _UPSAMPLE_2X))
+    if conv.bias is not None:
+        folded.bias.data.copy_(conv.bias.data)
+    return folded.requires_grad_(False)
+
+
 class SegmenterEncoder(nn.Module):
     """(B, 3, S, S) normalised images → (B, 128, S·scale/16, S·scale/16) frozen tokens."""
 
@@ -108,31 +127,47 @@ class SegmenterEncoder(nn.Module):
             raise InputError(f"{onnx_path}: not a VSCDNet frame encoder (expects one (B, 3, H, W) input and one "
                              f"(B, {self.embed_dim}, h, w) output; has {got}); pass the model folder "
                              "'annotate train model' wrote")
-        self.input_name, self.onnx_path, self._graph = inputs[0].name, Path(onnx_path), None
+        self.input_name, self.onnx_path, self._graph, self._folded = inputs[0].name, Path(onnx_path), None, False
 
     def _torch_graph(self) -> ConvGraph | None:
-        """The graph as torch modules (built on first use, None where the graph has other operators)."""
+        """The graph as torch modules (built on first use, None where the graph has other operators). At
+        scale 2, a first 4×4 stride-4 convolution is folded with the upsampling (``fold_upsampling``):
+        the graph then takes the frames at their own size, edge-padded by one pixel (2× faster)."""
         if self._graph is None:
             import onnx
 
             try:
-                self._graph = ConvGraph(onnx.load(str(self.onnx_path))).eval().to(memory_format=torch.channels_last)
+                graph = ConvGraph(onnx.load(str(self.onnx_path)))
             except ValueError:
                 self._graph = False
+                return None
+            first = [step for step in graph.steps if graph.input in step[1]]
+            folded = (fold_upsampling(graph.convs[0]) if self.scale == 2 and len(first) == 1 and first[0][0] == 0
+                      else None)
+            if folded is not None:
+                graph.convs[0] = folded
+            self._graph, self._folded = graph.eval().to(memory_format=torch.channels_last), folded is not None
         return self._graph or None
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def _upsampled(self, images: torch.Tensor) -> torch.Tensor:
         size = self.input_size * self.scale
+        return F.interpolate(images.float(), size=(size, size), mode="bilinear", align_corners=False)
+
+    def _graph_input(self, images: torch.Tensor) -> torch.Tensor:
+        """What the torch graph takes: the edge-padded frames where the upsampling is folded in, else upsampled."""
+        return F.pad(images.float(), (1, 1, 1, 1), mode="replicate") if self._folded else self._upsampled(images)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
         bfloat16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
         graph = self._torch_graph() if bfloat16 else None
         out = []
         with torch.no_grad():
             for i in range(0, len(images), self.batch):
-                x = F.interpolate(images[i:i + self.batch].float(), size=(size, size), mode="bilinear",
-                                  align_corners=False)
                 if graph is not None:
-                    out.append(graph(x.contiguous(memory_format=torch.channels_last)).float().contiguous())
+                    x = self._graph_input(images[i:i + self.batch]).contiguous(memory_format=torch.channels_last)
+                    out.append(graph(x).float().contiguous())
                 else:
+                    x = self._upsampled(images[i:i + self.batch])
                     (tokens,) = self.session.run(None, {self.input_name: np.ascontiguousarray(x.numpy())})
                     out.append(torch.from_numpy(tokens))
         return torch.cat(out)
