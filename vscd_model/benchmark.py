@@ -51,7 +51,7 @@ def measure(model: str, ref: str, query: str, keyframes: int, repeats: int, thre
         all_frames_s = time.perf_counter() - t0
     frames = open_recording(Path(query)).num_frames
     return {"keyframes": keyframes, "frame_size": list(qf[0].shape[1::-1]), "threads": threads,
-            "precision": "bfloat16" if predictor.bfloat16 else "float32",
+            "precision": predictor.precision,
             "model_load_s": round(load_s, 3), "decode_s": round(decode_s, 3),
             "predict_first_s": round(times[0], 3), "predict_median_s": round(float(np.median(times)), 3),
             "predict_plus_decode_s": round(float(np.median(times)) + decode_s, 3),

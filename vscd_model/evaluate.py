@@ -109,7 +109,7 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
                              strata=res["strata"])
     best_base = methods[BASELINE]["f1"]
     return {"preset": preset, "seed": seed, "pairs": len(test), "keyframes": keyframes, "model": str(model),
-            "precision": "bfloat16" if predictor.bfloat16 else "float32",
+            "precision": predictor.precision,
             "model_calibration": {"threshold": threshold, "min_area": min_area},
             "baseline_calibration": {"threshold": tuned["threshold"], "min_area": tuned["min_area"]},
             "methods": methods, "best_baseline": BASELINE,
@@ -194,7 +194,7 @@ def evaluate_real(model: str | Path, masks_dir: Path, images_root: Path, overlay
     summary = {s: {"f1": round(float(np.mean([r[s]["f1"] for r in rows])), 4),
                    "false_alarm_share": round(float(np.mean([r[s]["false_alarm_share"] for r in rows])), 4)}
                for s in ("same_view", "cross_view")}
-    return {"model": str(model), "precision": "bfloat16" if predictor.bfloat16 else "float32", "frames": rows,
+    return {"model": str(model), "precision": predictor.precision, "frames": rows,
             **summary,
             "cross_to_same_view": round(summary["cross_view"]["f1"] / max(summary["same_view"]["f1"], 1e-9), 3)}
 

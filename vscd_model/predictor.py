@@ -32,27 +32,37 @@ class KeyframePrediction:
 PRECISIONS = ("auto", "float32", "bfloat16")
 
 
-def native_bfloat16() -> bool:
-    """Whether this CPU has bfloat16 arithmetic in hardware (elsewhere oneDNN emulates it, slowly)."""
-    cpu = torch.cpu
-    return any(getattr(cpu, name, lambda: False)() for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
+def resolve_precision(precision: str) -> str:
+    """"float32" or "bfloat16": "auto" is bfloat16 where this CPU has bfloat16 arithmetic in hardware
+    (elsewhere oneDNN emulates it, slowly)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision != "auto":
+        return precision
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    native = any(getattr(torch.cpu, name, lambda: False)() for name in checks)
+    return "bfloat16" if native else "float32"
 
 
 class VSCDPredictor:
     def __init__(self, model: VSCDNet, chunk: int = 4, precision: str = "auto"):
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        self.model, self.chunk = model.eval(), chunk
-        self.bfloat16 = precision == "bfloat16" or (precision == "auto" and native_bfloat16())
+        self.model, self.chunk, self.precision = model.eval(), chunk, resolve_precision(precision)
         if self.bfloat16:
             self.model.to(memory_format=torch.channels_last)  # oneDNN's fast layout for bfloat16 convolutions
         self.size = model.encoder.input_size
         self._ref_tokens = self._ref_images = self._prior = self._matching = self._candidates = None
 
+    @property
+    def bfloat16(self) -> bool:
+        return self.precision == "bfloat16"
+
+    def _autocast(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bfloat16)
+
     def _encode(self, images: torch.Tensor, progress=None) -> torch.Tensor:
         out = []
         for i in range(0, len(images), self.chunk):
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bfloat16):
+            with self._autocast():
                 out.append(self.model.encode(images[i:i + self.chunk]).float())
             if progress is not None:
                 progress.update(len(images[i:i + self.chunk]))
@@ -65,7 +75,7 @@ class VSCDPredictor:
         for i in range(0, len(query), self.chunk):
             sl = slice(i, i + self.chunk)
             chunk_prior = None if prior is None else (lambda q, r, i=i: prior(q + i, r))
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bfloat16):
+            with self._autocast():
                 logits = self.model.change_logits(tokens_query[sl], self._ref_tokens, query_images[sl],
                                                   candidates[sl], matching[sl], self._ref_images, chunk_prior)
             for p in torch.sigmoid(logits[:, 0].float()).numpy():

@@ -126,10 +126,10 @@ def candidates(conf: dict, recordings: dict[str, Path], cache: Path, progress: b
     VSCDNet marks on a query frame both what appeared and where something disappeared; an appeared candidate
     gets the mean probability of the auxiliary → query run over its region (high: the place of a disappeared
     object, which the auxiliary recording still shows)."""
-    from vscd_model.predictor import native_bfloat16
+    from vscd_model.predictor import resolve_precision
 
     runs = {kind: roles for kind, roles in ROLES.items() if all(r in recordings for r in roles)}
-    precision = "bfloat16" if native_bfloat16() else "float32"  # in the key: the two differ slightly
+    precision = resolve_precision("auto")  # in the key: bfloat16 and float32 runs differ slightly
     key = hashlib.sha1(json.dumps([{r: fingerprint(p) for r, p in recordings.items()}, _model_key(conf["model"]),
                                    conf, sorted(runs), precision], sort_keys=True).encode()).hexdigest()
     try:

@@ -86,20 +86,25 @@ def standardise(images: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
 
 
 def pixel_residual(query_images: torch.Tensor, ref_images: torch.Tensor, flow: torch.Tensor, weight: torch.Tensor,
-                   query_index: torch.Tensor, ref_index: torch.Tensor, eps: float) -> torch.Tensor:
+                   query_index: torch.Tensor, ref_index: torch.Tensor, eps: float, scale: int = 1) -> torch.Tensor:
     """The flow carried to pixels (an extension): each candidate's reference frame is warped onto
-    its query frame by its pixel flow (N, 2, S, S), |standardised query − standardised warped
-    reference| is fused over the candidates with their fusion weights (token grid, upsampled),
-    pixels the warp leaves empty excluded. Returns (T_q, 4, S, S): the residual's 3 channels and
-    the share of the fusion weight that covered the pixel."""
+    its query frame by its pixel flow (N, 2, S/scale, S/scale: the frames are average-pooled by
+    ``scale`` first), |standardised query − standardised warped reference| is fused over the
+    candidates with their fusion weights (token grid, upsampled), pixels the warp leaves empty
+    excluded. Returns (T_q, 4, S, S) (upsampled from S/scale): the residual's 3 channels and the
+    share of the fusion weight that covered the pixel."""
     size = query_images.shape[-2:]
-    used, inverse = torch.unique(ref_index, return_inverse=True)  # standardise each reference frame once
-    ref = standardise(ref_images[used])[inverse]
+    used, inverse = torch.unique(ref_index, return_inverse=True)  # pool and standardise each reference frame once
+    query, ref = query_images.float(), ref_images[used].float()
+    if scale > 1:
+        query, ref = F.avg_pool2d(query, scale), F.avg_pool2d(ref, scale)
+    ref = standardise(ref)[inverse]
     warped = warp(torch.cat([ref, torch.ones_like(ref[:, :1])], 1), flow)  # one sampling pass: pixels, coverage
-    residual, covered = (standardise(query_images)[query_index] - warped[:, :-1]).abs(), warped[:, -1:]
-    w = F.interpolate(weight.float(), size=size, mode="bilinear", align_corners=False)
+    residual, covered = (standardise(query)[query_index] - warped[:, :-1]).abs(), warped[:, -1:]
+    w = F.interpolate(weight.float(), size=query.shape[-2:], mode="bilinear", align_corners=False)
     n = len(query_images)
-    return torch.cat([fuse(residual, w * covered, query_index, n, eps), fuse(covered, w, query_index, n, eps)], 1)
+    out = torch.cat([fuse(residual, w * covered, query_index, n, eps), fuse(covered, w, query_index, n, eps)], 1)
+    return out if scale == 1 else F.interpolate(out, size=size, mode="bilinear", align_corners=False)
 
 
 def to_pixels(disp: torch.Tensor, size, stride: int) -> torch.Tensor:

@@ -19,7 +19,6 @@ from typing import Callable
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from vscd_model.modeling.candidates import CandidateConf, candidate_sets
@@ -166,10 +165,7 @@ class VSCDNet(nn.Module):
                 raise ValueError("this model's decoder needs the reference frames (pixel_residual): pass ref_images")
             flow = (to_pixels(disp, size, stride) if prior_px is None
                     else prior_px + to_pixels(disp - prior_tokens, size, stride))
-            q_px, r_px = ((F.avg_pool2d(x.float(), scale) if scale > 1 else x) for x in (query_images, ref_images))
-            residual = pixel_residual(q_px, r_px, flow, weight, qi, si, c.fusion_eps)
-            if scale > 1:
-                residual = F.interpolate(residual, size=query_images.shape[-2:], mode="bilinear", align_corners=False)
+            residual = pixel_residual(query_images, ref_images, flow, weight, qi, si, c.fusion_eps, scale)
             guide = torch.cat([query_images, residual.to(query_images.dtype)], 1)
         return self.decoder(fuse(features, weight, qi, len(candidates), c.fusion_eps), guide), disp, prior_tokens
 
