@@ -20,6 +20,24 @@ def test_training_command_exports_a_sam_v1_contract_model(tmp_path):
     assert pred.masks.shape == (3, 120, 160) and pred.low_res.shape == (3, 256, 256)
 
 
+def test_the_architecture_sizes_keep_the_embedding_contract():
+    """Any widths and block count give SAM v1's (B, 256, S/16, S/16) embedding; the stride-16 blocks
+    are dilated 1, 2, 4, 8 in turn; the default sizes are the shipped model's."""
+    import torch
+
+    from annotator.segment.modeling.image_encoder import ImageEncoder, Residual
+    from annotator.segment.modeling.segmenter import Architecture, PromptableSegmenter
+
+    encoder = ImageEncoder((8, 16, 40), blocks=5).eval()
+    with torch.no_grad():
+        assert encoder(torch.zeros(1, 3, 64, 64)).shape == (1, 256, 4, 4)
+    blocks = [m for m in encoder.down if isinstance(m, Residual)][1:]  # after the stride-8 block
+    assert [b.body[1].dilation[0] for b in blocks] == [1, 2, 4, 8, 1]
+    shipped = json.loads((BUNDLED_DIR / "model.json").read_text())
+    assert sum(p.numel() for p in PromptableSegmenter(Architecture(**shipped["conf"].get("arch", {}))).parameters()) \
+        == shipped["parameters"]
+
+
 def test_bundled_model_is_shipped_small():
     files = [BUNDLED_DIR / n for n in ("encoder.onnx", "decoder.onnx", "model.json", "MODEL_CARD.md")]
     assert all(f.is_file() for f in files)

@@ -24,19 +24,24 @@ import torch.nn.functional as F
 from annotator.io.atomic import atomic_file, write_json
 from annotator.segment import data
 from annotator.segment.export import export
-from annotator.segment.modeling.segmenter import PromptableSegmenter
+from annotator.segment.modeling.segmenter import Architecture, PromptableSegmenter
 from annotator.training import bce_dice, fit, seed_everything
 
-confs = {
-    "bundled": {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
-                "iters": 2400, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
-                "val_every": 300, "seed": 0, "threads": 2, "distractors": 0.0, "interactive": False},
-    "bundled-v2": {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
-                   "iters": 2400, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
-                   "val_every": 300, "seed": 0, "threads": 2, "distractors": 0.35, "interactive": True},
+BUNDLED = {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_recording": 8,
+           "iters": 2400, "batch": 8, "prompts": 3, "crop": 384, "lr": 2e-3, "weight_decay": 1e-4,
+           "val_every": 300, "seed": 0, "threads": 2, "distractors": 0.0, "interactive": False}
+# issue 16's capacity: 3.6x the parameters, the embedding 49 ms at 640x480 on 2 cores
+LARGE = {"encoder_widths": [16, 48, 128], "encoder_blocks": 4, "decoder_width": 64, "decoder_fine": 16}
+
+confs = {  # the trials' figures are in the model card
+    "bundled": BUNDLED,
+    "bundled-v2": dict(BUNDLED, distractors=0.35, interactive=True),
+    "bundled-v3": dict(BUNDLED, distractors=0.35, interactive=True, arch=LARGE),
+    "bundled-large": dict(BUNDLED, arch=LARGE),
     "smoke": {"train_pairs": 2, "hard_pairs": 0, "val_pairs": 1, "frames_per_recording": 3,
               "iters": 4, "batch": 2, "prompts": 2, "crop": 256, "lr": 1e-3, "weight_decay": 1e-4,
-              "val_every": 2, "seed": 0, "threads": 2, "distractors": 0.5, "interactive": True},
+              "val_every": 2, "seed": 0, "threads": 2, "distractors": 0.5, "interactive": True,
+              "arch": {"encoder_widths": [8, 16, 32], "encoder_blocks": 2, "decoder_width": 16, "decoder_fine": 8}},
 }
 
 
@@ -150,7 +155,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
     rng = np.random.default_rng(conf["seed"] + 1)
     val_batches = [_batch(data.CropSampler(val, conf["crop"], conf["prompts"], seed=123), conf["batch"])
                    for _ in range(6)]
-    model = PromptableSegmenter()
+    model = PromptableSegmenter(Architecture(**conf.get("arch", {})))
     last = {}
 
     def step():

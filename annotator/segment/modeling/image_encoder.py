@@ -27,14 +27,21 @@ class Residual(nn.Module):
         return torch.relu(x + self.body(x))
 
 
+DILATIONS = (1, 2, 4, 8, 1, 2, 4, 8)  # of the stride-16 residual blocks, in order
+
+
 class ImageEncoder(nn.Module):
-    def __init__(self):
+    """``widths``: channels at strides 4, 8 and 16; ``blocks``: residual blocks at stride 16 (dilated
+    1, 2, 4, 8, …: the context grows without losing resolution)."""
+
+    def __init__(self, widths: tuple[int, int, int] = (16, 32, 64), blocks: int = 3):
         super().__init__()
-        self.stem = nn.Sequential(conv_bn(3, 16, k=4, stride=4), conv_bn(16, 16))  # stride 4
-        self.detail = nn.Conv2d(16, DETAIL_CHANNELS, 3, padding=1)
-        self.down = nn.Sequential(conv_bn(16, 32, stride=2), Residual(32),  # stride 8
-                                  conv_bn(32, 64, stride=2), Residual(64), Residual(64, 2), Residual(64, 4))  # 16
-        self.head = nn.Conv2d(64, SEMANTIC_CHANNELS, 1)
+        c4, c8, c16 = widths
+        self.stem = nn.Sequential(conv_bn(3, c4, k=4, stride=4), conv_bn(c4, c4))  # stride 4
+        self.detail = nn.Conv2d(c4, DETAIL_CHANNELS, 3, padding=1)
+        self.down = nn.Sequential(conv_bn(c4, c8, stride=2), Residual(c8),  # stride 8
+                                  conv_bn(c8, c16, stride=2), *(Residual(c16, d) for d in DILATIONS[:blocks]))  # 16
+        self.head = nn.Conv2d(c16, SEMANTIC_CHANNELS, 1)
 
     def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(semantic (B, 128, S/16, S/16), detail folded to (B, 128, S/16, S/16))."""

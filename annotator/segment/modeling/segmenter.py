@@ -1,5 +1,7 @@
 """The bundled promptable segmenter: encoder + prompt maps + decoder."""
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -10,12 +12,22 @@ from annotator.segment.modeling.prompt_encoder import PromptEncoder
 EMBED_STRIDE, MASK_STRIDE = 16, 4
 
 
+@dataclass(frozen=True)
+class Architecture:
+    """The sizes that training chooses (inference reads the exported ONNX graphs, not these)."""
+
+    encoder_widths: tuple[int, int, int] = (16, 32, 64)
+    encoder_blocks: int = 3
+    decoder_width: int = 48
+    decoder_fine: int = 12
+
+
 class PromptableSegmenter(nn.Module):
-    def __init__(self):
+    def __init__(self, arch: Architecture = Architecture()):
         super().__init__()
-        self.image_encoder = ImageEncoder()
+        self.image_encoder = ImageEncoder(tuple(arch.encoder_widths), arch.encoder_blocks)
         self.prompt_encoder = PromptEncoder()
-        self.mask_decoder = MaskDecoder()
+        self.mask_decoder = MaskDecoder(arch.decoder_width, arch.decoder_fine)
 
     def decode(self, embedding: torch.Tensor, points: torch.Tensor, labels: torch.Tensor,
                mask_input: torch.Tensor, has_mask: torch.Tensor):
