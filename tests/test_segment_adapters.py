@@ -1,5 +1,7 @@
 """SAM v1 / SAM2 adapters against tiny ONNX graphs with the real tensor contracts."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -198,3 +200,27 @@ def test_sam2_decoder_with_a_sam1_encoder_is_rejected(models, tmp_path):
     (folder / "m_decoder.onnx").write_bytes((models["sam2"] / "sam2_decoder.onnx").read_bytes())
     with pytest.raises(InputError, match="SAM2 encoder takes 'image'"):
         load_segmenter(folder)
+
+
+def test_clicks_get_the_single_mask_of_a_project_trained_model_only(models, tmp_path):
+    """A SAM export answers clicks alone with its best multimask output (SAM's advice); a model made
+    by ``annotate train segmenter`` (its model.json says so) with its single-mask output, which its
+    training optimises for every prompt — in propagation as in the evaluation."""
+    import shutil
+
+    from annotator.label.propagate import _predict
+    from annotator.label.prompts import FramePrompt
+
+    assert not load_segmenter(models["sam1"]).clicks_single_mask
+    assert load_segmenter("bundled").clicks_single_mask
+    ours = tmp_path / "ours"
+    shutil.copytree(models["sam1"], ours)
+    (ours / "model.json").write_text(json.dumps({"train_seeds": [1, 2], "best_val_iou_mask0": 0.7}))
+    assert load_segmenter(ours).clicks_single_mask
+    (ours / "model.json").write_text("{not json")
+    assert not load_segmenter(ours).clicks_single_mask
+    click = FramePrompt(0, None, ((150.0, 50.0),), (1,))
+    assert _predict(_predictor(models["sam1"]), click)[1] == pytest.approx(0.9)  # the best of masks 1..3
+    trained = _predictor(models["sam1"])
+    trained.model.clicks_single_mask = True
+    assert _predict(trained, click)[1] == pytest.approx(tiny_onnx.IOU[0])

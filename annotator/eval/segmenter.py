@@ -1,7 +1,8 @@
 """``annotate eval segmenter``: prompt quality and latency of a segmenter on held-out frames.
 
 Protocol per visible object (as a person labels): a tight box (single-mask output); one click at
-the deepest interior point (multimask, best by predicted IoU); three clicks: that click plus two
+the deepest interior point (the model's answer to clicks alone: the single-mask output for a
+project-trained model, else SAM's best multimask output by predicted IoU); three clicks: that click plus two
 corrective clicks at the centre of the largest error region, each round fed the previous
 low-res mask (SAM's interactive protocol). Optionally the same box protocol on real masks.
 
@@ -74,7 +75,8 @@ def evaluate_object(predictor: Predictor, gt: np.ndarray) -> tuple[dict[str, flo
            "outside_box": prompt_region.outside_box_share(raw.masks[0], box)}
     clicks = [data.central_click(gt)]
     labels = [1]
-    first, masks = predict(np.array(clicks), np.array(labels))
+    first, masks = predict(np.array(clicks), np.array(labels),
+                           multimask_output=not predictor.model.clicks_single_mask)
     pred, low = masks[first.best], first.low_res[first.best]
     out["click1"] = iou(pred, gt)
     for _ in range(2):

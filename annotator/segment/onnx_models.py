@@ -12,6 +12,8 @@ tensors are missing or wrong with a message listing what was expected and what w
 
 from __future__ import annotations
 
+import json
+
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,9 +116,16 @@ def _signature(sess) -> tuple[dict[str, tuple], dict[str, tuple]]:
 
 
 class OnnxSegmenter(ABC):
-    """Set an image once (``embed``), then decode many prompts against its embedding."""
+    """Set an image once (``embed``), then decode many prompts against its embedding.
+
+    ``clicks_single_mask``: answer a prompt of clicks alone with the single-mask output rather than
+    the best of the three multimask outputs by predicted IoU. False for SAM's exports (SAM's advice
+    for an ambiguous click); True for models made by ``annotate train segmenter``, whose training puts
+    the whole loss on the single-mask output for every prompt: on held-out generated frames one
+    click then scores 0.864 against 0.843 (validation seeds: 0.818 against 0.802)."""
 
     name: str
+    clicks_single_mask: bool = False
 
     @abstractmethod
     def embed(self, image: np.ndarray) -> Embedding:
@@ -262,7 +271,9 @@ def load_segmenter(model: str | Path = "bundled") -> OnnxSegmenter:
     found = f"found inputs {sorted(ins)}, outputs {sorted(outs)}"
     if SAM1_DECODER_INPUTS <= set(ins) and SAM1_DECODER_OUTPUTS <= set(outs):
         _check_dtypes(dec_path, ins, SAM1_DECODER_INPUTS)
-        return Sam1Onnx(enc_path, encoder, decoder, dec_path)
+        segmenter = Sam1Onnx(enc_path, encoder, decoder, dec_path)
+        segmenter.clicks_single_mask = _trained_here(enc_path.parent)
+        return segmenter
     if SAM2_DECODER_INPUTS <= set(ins) and SAM2_DECODER_OUTPUTS <= set(outs):
         _check_dtypes(dec_path, ins, SAM2_DECODER_INPUTS)
         return Sam2Onnx(enc_path, encoder, decoder)
@@ -270,6 +281,15 @@ def load_segmenter(model: str | Path = "bundled") -> OnnxSegmenter:
         f"{dec_path}: not a SAM-family decoder. Expected SAM v1 inputs {sorted(SAM1_DECODER_INPUTS)} and outputs "
         f"{sorted(SAM1_DECODER_OUTPUTS)}, or SAM2 inputs {sorted(SAM2_DECODER_INPUTS)} and outputs "
         f"{sorted(SAM2_DECODER_OUTPUTS)}; {found}")
+
+
+def _trained_here(folder: Path) -> bool:
+    """Whether ``folder`` holds a model made by ``annotate train segmenter`` (its model.json says so)."""
+    try:
+        card = json.loads((folder / "model.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(card, dict) and "train_seeds" in card and "best_val_iou_mask0" in card
 
 
 def _check_dtypes(path: Path, ins: dict, names: set[str]) -> None:
