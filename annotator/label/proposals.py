@@ -40,8 +40,10 @@ from annotator.matching.features import FeatureSet
 from annotator.metrics import iou
 
 confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "link_iou": 0.3, "link_gap": 2,
-                     "confirm_frames": 2, "confirm_score": 0.9, "veto": 0.5, "merge_iou": 0.5, "first_id": 128,
+                     "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "merge_iou": 0.5, "first_id": 128,
                      "max_objects": 128}}
+# confirm_frames 3, chosen on validation pairs (seeds 4 000 000…, VSCDNet's validation split): against 2, object
+# precision 0.670 -> 0.773 at the same recall 0.733, frame F1 0.818 -> 0.836 (4: 0.692 recall; 5: F1 0.802)
 ROLES = {"disappeared": ("query", "auxiliary"), "appeared": ("reference", "query")}  # kind -> (reference, query)
 VETO = ("auxiliary", "query")  # VSCDNet's query-frame masks hold M_app ∪ M_dis: this run marks the M_dis part
 
