@@ -75,8 +75,7 @@ def evaluate_object(predictor: Predictor, gt: np.ndarray) -> tuple[dict[str, flo
            "outside_box": prompt_region.outside_box_share(raw.masks[0], box)}
     clicks = [data.central_click(gt)]
     labels = [1]
-    first, masks = predict(np.array(clicks), np.array(labels),
-                           multimask_output=not predictor.model.clicks_single_mask)
+    first, masks = predict(np.array(clicks), np.array(labels), multimask_output=predictor.multimask_for())
     pred, low = masks[first.best], first.low_res[first.best]
     out["click1"] = iou(pred, gt)
     for _ in range(2):

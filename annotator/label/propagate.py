@@ -97,9 +97,8 @@ def _predict(predictor: Predictor, prompt: FramePrompt) -> tuple[np.ndarray, flo
     box = None if prompt.box is None else np.array(prompt.box, np.float32)
     points = np.array(prompt.points, np.float32).reshape(-1, 2) if prompt.points else None
     labels = np.array(prompt.labels, np.float32) if prompt.points else None
-    # a box is unambiguous; clicks alone get SAM's three masks, best by score, unless the model's single mask is better
-    single = box is not None or predictor.model.clicks_single_mask
-    pred = predictor.predict(point_coords=points, point_labels=labels, box=box, multimask_output=not single)
+    pred = predictor.predict(point_coords=points, point_labels=labels, box=box,
+                             multimask_output=predictor.multimask_for(box))
     k = pred.best
     return pred.masks[k], float(pred.scores[k])
 

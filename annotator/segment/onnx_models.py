@@ -13,7 +13,6 @@ tensors are missing or wrong with a message listing what was expected and what w
 from __future__ import annotations
 
 import json
-
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path

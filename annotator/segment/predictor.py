@@ -35,6 +35,12 @@ class Predictor:
     def image_size(self) -> tuple[int, int]:
         return self._require().original_size
 
+    def multimask_for(self, box=None) -> bool:
+        """Whether a prompt is best answered by the three multimask outputs: clicks alone, unless the
+        model's single-mask output is the better answer (``OnnxSegmenter.clicks_single_mask``); a box
+        is unambiguous."""
+        return box is None and not self.model.clicks_single_mask
+
     def predict(self, point_coords=None, point_labels=None, box=None, mask_input=None,
                 multimask_output: bool = True) -> Prediction:
         """Masks (K, H, W), predicted IoU (K,) and low-res logits (K, 256, 256) for one prompt;
