@@ -51,6 +51,13 @@ def test_pair_index_does_not_depend_on_pair_count(tmp_path):
     assert load_meta(a)["room_size"] == meta_b.room.size.round(4).tolist()
 
 
+def test_progress_goes_to_stderr_and_stdout_holds_the_result(tmp_path, capsys):
+    assert cli(["synth", "--out", str(tmp_path), "--frames", "3-4", "--size", "64x48", "--changes", "1"]) == 0
+    out, err = capsys.readouterr()
+    assert out.strip() == f"1 pair(s) in {tmp_path}"  # what `--json` commands that generate pairs rely on
+    assert "pair_0000: 1 changes" in err
+
+
 def test_hard_preset_nuisances_change_pixels_not_labels(tmp_path):
     """Lighting change, blur, noise and compression alter the images; the labels of the same
     scene stay exactly the same."""

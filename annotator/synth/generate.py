@@ -23,6 +23,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -242,7 +243,8 @@ def generate_one(conf: dict, out_dir: Path, seed: int, index: int, force: bool =
     if progress:
         c = meta["changes"]
         print(f"{final}: {c['total']} changes ({c['appeared']} appeared, {c['disappeared']} disappeared), "
-              f"frames {[r['frames'] for r in meta['recordings'].values()]}, {time.perf_counter() - t0:.1f} s")
+              f"frames {[r['frames'] for r in meta['recordings'].values()]}, {time.perf_counter() - t0:.1f} s",
+              file=sys.stderr)  # progress, like the bars: stdout stays the command's result (--json: one line)
     return final
 
 
