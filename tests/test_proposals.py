@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from rerun.chunk import RrdReader
 
 from annotator.cli import main as cli
@@ -13,7 +14,10 @@ from annotator.eval import labels as eval_labels
 from annotator.io.atomic import write_json
 from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
-from annotator.label.proposals import box_iou, regions
+from annotator.ingest import FrameSet
+from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, change_maps,
+                                        confs, keyframe_evidence, regions)
+from annotator.label.tracks import ObjectTrack
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
 RUN = ["--query", str(EXAMPLE / "query.mp4"), "--aux", str(EXAMPLE / "auxiliary.mp4"), "--ref",
@@ -30,6 +34,81 @@ def test_regions_of_a_change_map_are_boxes_with_their_mean_probability():
     assert box_iou(box, (40.0, 10.0, 80.0, 30.0)) == 1 / 3
 
 
+def _maps_and_frames() -> tuple[ChangeMaps, FrameSet]:
+    """Appeared-run maps on source keyframes 0, 10, 20 (200 × 100 px) and working frames at half size taken
+    every 2nd source frame: a keyframe's working frame is source frame 10 -> working frame 5."""
+    probs = np.zeros((3, 100, 200), np.uint8)
+    probs[:, :, :100] = 255  # the left half changed on every keyframe
+    probs[1, :, 100:] = 230  # keyframe 10: the right half 0.9
+    frames = FrameSet("query", Path("unused"), "query.mp4", list(range(0, 21, 2)), (100, 50), (200, 100), 15.0, 21)
+    return ChangeMaps(0.5, {"appeared": [0, 10, 20]}, {"appeared": probs}), frames
+
+
+def _track(oid: int, masks: dict[int, slice]) -> ObjectTrack:
+    track = ObjectTrack(oid, "appeared", "query")
+    for w, cols in masks.items():
+        track.masks[w] = np.zeros((50, 100), bool)
+        track.masks[w][10:40, cols] = True
+        track.scores[w] = 0.9
+    return track
+
+
+def test_evidence_is_the_change_probability_inside_the_mask_on_each_keyframe():
+    maps, frames = _maps_and_frames()
+    assert maps.on("appeared", 11) is None and maps.on("veto", 0) is None
+    assert abs(maps.on("appeared", 10)[0, 150] - 230 / 255) < 1e-6
+    # masks on the right half: 0 on keyframe 0, 0.9 on keyframe 10, 0 on keyframe 20; working frame 3 (source 6)
+    # is no keyframe and does not count
+    right = _track(1, {0: slice(60, 90), 3: slice(0, 50), 5: slice(60, 90), 10: slice(60, 90)})
+    values = keyframe_evidence(right, maps, frames)
+    assert sorted(values) == [0, 5, 10] and values[0] == values[10] == 0.0 and abs(values[5] - 230 / 255) < 1e-6
+    half = _track(2, {0: slice(40, 60)})  # half on the changed side
+    assert abs(keyframe_evidence(half, maps, frames)[0] - 0.5) < 0.03
+    assert keyframe_evidence(_track(3, {1: slice(10, 40)}), maps, frames) == {}  # on no keyframe
+
+
+def test_objects_vscdnet_marks_on_fewer_than_half_their_keyframes_are_rejected_unless_corrected(tmp_path):
+    maps, frames = _maps_and_frames()
+    source = ProposalSource(confs["vscdnet"], {}, Prompts(), "bundled", {}, {}, tmp_path)
+    tracks = [_track(128, {0: slice(10, 40), 5: slice(10, 40), 10: slice(10, 40)}),  # on the changed half
+              _track(129, {0: slice(60, 90), 5: slice(60, 90), 10: slice(60, 90)}),  # marked on keyframe 10 only
+              _track(130, {0: slice(92, 100), 5: slice(92, 100), 10: slice(92, 100)}),  # the same, apart
+              _track(131, {0: slice(40, 50), 10: slice(50, 58)})]  # right where seen, carried off: 1 of 2
+    box = Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95)
+    proposed = {t.id: Proposal("appeared", "query", [0, 10, 20], box, 0.95, True, t.id, "confirmed") for t in tracks}
+    proposed[130].status = "confirmed, corrected by the prompts file"
+    source.proposals = list(proposed.values())
+    kept = source._merged(tracks, proposed, {"query": frames}, maps)
+    assert [t.id for t in kept] == [128, 130, 131]
+    assert not proposed[129].confirmed and proposed[129].status.startswith("rejected: mostly unchanged")
+    assert "1 of 3 keyframes" in proposed[129].status
+    assert proposed[128].evidence == 1.0 and proposed[131].evidence == 0.5
+    assert abs(proposed[129].record()["evidence"] - 1 / 3) < 1e-3
+
+
+def test_change_maps_are_cached_on_the_recordings_and_the_model(tmp_path, monkeypatch):
+    recordings = {r: EXAMPLE / f"{r}.mp4" for r in ("reference", "query", "auxiliary")}
+    cache = tmp_path / "change_maps.npz"
+    maps = change_maps(confs["vscdnet"], recordings, cache, progress=False)
+    assert set(maps.frames) == {"appeared", "disappeared", "veto"}
+    assert all(maps.probs[r].dtype == np.uint8 and len(maps.probs[r]) == len(maps.frames[r]) for r in maps.frames)
+    # an auxiliary that is the reference itself gives no veto run (it would veto every appeared object)
+    same = dict(recordings, auxiliary=recordings["reference"])
+    assert set(change_maps(confs["vscdnet"], same, tmp_path / "same.npz", progress=False).frames) == \
+        {"appeared", "disappeared"}
+
+    import vscd_model.predict
+
+    def no_prediction(*args, **kwargs):
+        raise AssertionError("VSCDNet ran again")
+
+    monkeypatch.setattr(vscd_model.predict, "predict_pair", no_prediction)
+    again = change_maps(confs["vscdnet"], recordings, cache, progress=False)
+    assert again.frames == maps.frames and all((again.probs[r] == maps.probs[r]).all() for r in maps.frames)
+    with pytest.raises(AssertionError, match="ran again"):  # other recordings: another key
+        change_maps(confs["vscdnet"], dict(recordings, query=recordings["auxiliary"]), cache, progress=False)
+
+
 def _labels(out: Path) -> dict:
     return json.loads((out / "labels" / "labels.json").read_text())
 
@@ -44,6 +123,7 @@ def test_pair_without_prompts_proposes_the_changed_objects_and_a_prompts_file_wi
     assert objects and all(o["source"].startswith("proposal (vscdnet)") for o in objects.values())
     assert {c["id"] for c in candidates if c["status"] == "confirmed"} == set(objects)
     assert any(c["status"].startswith("rejected") for c in candidates)  # kept for the reviewer
+    assert all(c["evidence"] >= confs["vscdnet"]["min_evidence"] for c in candidates if c["status"] == "confirmed")
     scored = eval_labels.score_pair(EXAMPLE, out / "labels", [])
     assert scored["object_recall"] >= 0.6 and scored["f1"] >= 0.6  # measured: 0.83 and 0.71
 

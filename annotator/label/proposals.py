@@ -13,17 +13,22 @@ roles.
 Each keyframe's mask (the model's calibrated threshold, regions ≥ ``min_area`` of the frame) gives
 one candidate box per region. Candidates on neighbouring keyframes of one recording are the same
 object when the feature motion between the two frames carries one box onto the other (box IoU ≥
-``link_iou``). A group is **confirmed** when it is seen on ≥ ``confirm_frames`` keyframes or once
+``link_iou``). A group is **confirmed** when it is seen on ≥ ``confirm_frames`` keyframes (fewer on a
+recording with fewer keyframes than ``keyframes``: :func:`needed`) or once
 with a mean probability ≥ ``confirm_score``; it becomes an object prompted by one box on the
-keyframe where it is largest, and is propagated like a person's prompt. The other groups are kept
-as rejected candidates for the reviewer. Proposed objects are numbered from ``first_id`` (128).
+keyframe where it is largest, and is propagated like a person's prompt. A propagated object is then
+checked against the evidence once more (:func:`keyframe_evidence`): where VSCDNet marks its mask
+(mean probability inside ≥ ``min_evidence``) on fewer than half of its keyframes, the segmenter has
+taken an unchanged thing — a wall a false alarm touched, an unchanged object next to a loose box — and
+it is rejected. The other groups are kept as rejected candidates for the reviewer. Proposed objects
+are numbered from ``first_id`` (128).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -31,7 +36,7 @@ import numpy as np
 
 from annotator.errors import CACHE_ERRORS
 from annotator.ingest import FrameSet
-from annotator.io.atomic import write_json
+from annotator.io.atomic import atomic_file
 from annotator.io.recording import fingerprint
 from annotator.label.prompts import FramePrompt, ObjectPrompt, Prompts
 from annotator.label.propagate import Motion, PromptSource, box_of, working_frame
@@ -40,10 +45,14 @@ from annotator.matching.features import FeatureSet
 from annotator.metrics import iou
 
 confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "link_iou": 0.3, "link_gap": 2,
-                     "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "merge_iou": 0.5, "first_id": 128,
-                     "max_objects": 128}}
+                     "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "min_evidence": 0.5, "merge_iou": 0.5,
+                     "first_id": 128, "max_objects": 128}}
 # confirm_frames 3, chosen on validation pairs (seeds 4 000 000…, VSCDNet's validation split): against 2, object
-# precision 0.670 -> 0.773 at the same recall 0.733, frame F1 0.818 -> 0.836 (4: 0.692 recall; 5: F1 0.802)
+# precision 0.670 -> 0.773 at the same recall 0.733, frame F1 0.818 -> 0.836 (4: 0.692 recall; 5: F1 0.802).
+# min_evidence 0.5 and "fewer than half of its keyframes": majority rules, not tuned (true objects' values overlap
+# invented ones' between 0.45 and 0.9). On 6 validation pairs object precision 0.770 -> 0.787 at the same recall
+# and F1; the median of the values (< 0.5) did slightly better there (0.796) but rejects true objects whose track
+# is right where seen and carried onto another object between far-apart views (ObChange Kitchen's coffee can).
 ROLES = {"disappeared": ("query", "auxiliary"), "appeared": ("reference", "query")}  # kind -> (reference, query)
 VETO = ("auxiliary", "query")  # VSCDNet's query-frame masks hold M_app ∪ M_dis: this run marks the M_dis part
 
@@ -74,6 +83,7 @@ class Proposal:
     id: int | None = None
     status: str = ""  # confirmed | rejected: why | removed by the prompts file | a person's object there
     sightings: list[Candidate] = field(default_factory=list)  # the largest one per keyframe: the object's prompts
+    evidence: float | None = None  # the share of its track's keyframes where VSCDNet marks its mask (tracked ones)
 
     def prompt(self) -> ObjectPrompt:
         """A box on every keyframe it was seen on: propagation restarts from each, so the track covers the
@@ -85,7 +95,8 @@ class Proposal:
     def record(self) -> dict:
         return {"id": self.id, "kind": self.kind, "recording": self.recording, "frames": self.frames,
                 "frame": self.best.frame, "box": [round(v, 1) for v in self.best.box],
-                "score": round(self.score, 3), "status": self.status}
+                "score": round(self.score, 3),
+                "evidence": None if self.evidence is None else round(self.evidence, 3), "status": self.status}
 
 
 def _overlap(a: ObjectTrack, b: ObjectTrack) -> float:
@@ -123,21 +134,42 @@ def _model_key(model: str) -> str:
     return json.dumps([[f.name, f.stat().st_size, f.stat().st_mtime_ns] for f in sorted(root.iterdir()) if f.is_file()])
 
 
-def candidates(conf: dict, recordings: dict[str, Path], cache: Path, progress: bool = True) -> list[Candidate]:
-    """Every keyframe region of both VSCDNet runs (cached under ``cache`` on the recordings, model and conf).
-    VSCDNet marks on a query frame both what appeared and where something disappeared; an appeared candidate
-    gets the mean probability of the auxiliary → query run over its region (high: the place of a disappeared
-    object, which the auxiliary recording still shows)."""
+@dataclass
+class ChangeMaps:
+    """VSCDNet's change probability on the keyframes of each run: ``appeared`` (reference → query, on query
+    keyframes), ``disappeared`` (query → auxiliary, on auxiliary keyframes) and ``veto`` (auxiliary → query, on
+    query keyframes: the places of disappeared objects); stored as uint8 (probability × 255)."""
+
+    threshold: float  # the model's calibrated mask threshold
+    frames: dict[str, list[int]]  # run -> its source keyframes
+    probs: dict[str, np.ndarray]  # run -> (keyframes, H, W) uint8
+
+    def on(self, run: str, frame: int) -> np.ndarray | None:
+        """The probability map (float) of ``run`` on source ``frame``, or None where it is not a keyframe."""
+        if run not in self.frames or frame not in self.frames[run]:
+            return None
+        return self.probs[run][self.frames[run].index(frame)].astype(np.float32) / 255
+
+
+def change_maps(conf: dict, recordings: dict[str, Path], cache: Path, progress: bool = True) -> ChangeMaps:
+    """VSCDNet's runs for the kinds the recordings allow (cached under ``cache`` on the recordings, model and
+    conf). An auxiliary that is the reference itself gives no veto run (it would veto everything)."""
     from vscd_model.predictor import resolve_precision
 
     runs = {kind: roles for kind, roles in ROLES.items() if all(r in recordings for r in roles)}
+    if "appeared" in runs and "auxiliary" in recordings and \
+            fingerprint(recordings[VETO[0]]) != fingerprint(recordings[ROLES["appeared"][0]]):
+        runs["veto"] = VETO
     precision = resolve_precision("auto")  # in the key: bfloat16 and float32 runs differ slightly
     key = hashlib.sha1(json.dumps([{r: fingerprint(p) for r, p in recordings.items()}, _model_key(conf["model"]),
-                                   conf, sorted(runs), precision], sort_keys=True).encode()).hexdigest()
+                                   conf["model"], conf["keyframes"], sorted(runs), precision],
+                                  sort_keys=True).encode()).hexdigest()
     try:
-        saved = json.loads(cache.read_text())
-        if saved["key"] == key:
-            return [Candidate(**c) for c in saved["candidates"]]
+        with np.load(cache) as saved:
+            if str(saved["key"]) == key:
+                meta = json.loads(str(saved["meta"]))
+                return ChangeMaps(meta["threshold"], {r: meta["frames"][r] for r in runs},
+                                  {r: saved[f"probs_{r}"] for r in runs})
     except CACHE_ERRORS:
         pass
     from vscd_model.build import load_model, mask_settings
@@ -147,22 +179,58 @@ def candidates(conf: dict, recordings: dict[str, Path], cache: Path, progress: b
     net, info = load_model(conf["model"])
     threshold, _ = mask_settings(info)
     predictor = VSCDPredictor(net, precision=precision)
-    found = []
-    for kind, (ref, query) in runs.items():
+    frames, probs = {}, {}
+    for run, (ref, query) in runs.items():
         pred = predict_pair(predictor, recordings[ref], recordings[query], conf["keyframes"], progress)
-        vetoing = kind == "appeared" and fingerprint(recordings[VETO[0]]) != fingerprint(recordings[ref])
-        veto = (predict_pair(predictor, recordings[VETO[0]], recordings[VETO[1]], conf["keyframes"], progress).probs
-                if vetoing else [None] * len(pred.probs))  # an auxiliary that is the reference vetoes everything
-        for frame, prob, against in zip(pred.query_frames, pred.probs, veto):
-            for box, area, score, pixels in regions(prob, threshold, conf["min_area"]):
-                found.append(Candidate(kind, query, int(frame), box, area, score,
+        frames[run] = [int(f) for f in pred.query_frames]
+        probs[run] = np.round(np.asarray(pred.probs) * 255).astype(np.uint8)
+    with atomic_file(cache) as tmp:
+        np.savez_compressed(tmp, key=np.array(key), meta=np.array(json.dumps({"threshold": float(threshold),
+                                                                                "frames": frames})),
+                            **{f"probs_{r}": v for r, v in probs.items()})
+    return ChangeMaps(float(threshold), frames, probs)
+
+
+def candidates(conf: dict, maps: ChangeMaps) -> list[Candidate]:
+    """Every keyframe region of the appeared and disappeared runs. VSCDNet marks on a query frame both what
+    appeared and where something disappeared; an appeared candidate gets the mean probability of the veto run
+    over its region (high: the place of a disappeared object, which the auxiliary recording still shows)."""
+    found = []
+    for kind, (_, query) in ROLES.items():
+        for frame in maps.frames.get(kind, []):
+            against = maps.on("veto", frame) if kind == "appeared" else None
+            for box, area, score, pixels in regions(maps.on(kind, frame), maps.threshold, conf["min_area"]):
+                found.append(Candidate(kind, query, frame, box, area, score,
                                        None if against is None else float(against[pixels].mean())))
-    write_json(cache, {"key": key, "candidates": [asdict(c) for c in found]})
     return found
 
 
-def group(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], features: dict[str, FeatureSet],
-          motion_conf: dict) -> list[Proposal]:
+def needed(conf: dict, maps: ChangeMaps, kind: str) -> int:
+    """Keyframes a proposal of ``kind`` must be seen on: ``confirm_frames`` of ``keyframes``, scaled down for a
+    recording with fewer keyframes (a handful of photographs, like ObChange's 4–6 views of a room, cannot show
+    an object on 3), never below 2."""
+    share = min(1.0, len(maps.frames.get(kind, [])) / conf["keyframes"])
+    return max(2, min(conf["confirm_frames"], round(conf["confirm_frames"] * share)))
+
+
+def keyframe_evidence(track: ObjectTrack, maps: ChangeMaps, frames: FrameSet) -> dict[int, float]:
+    """Per keyframe of its kind's run where the track has a mask (by working frame): the mean change
+    probability inside that mask. Below one half, VSCDNet marks less than half of what the segmenter calls the
+    object there: a wall a false alarm touched, an unchanged object a loose box took in, or a track that
+    propagation carried onto another object."""
+    values = {}
+    for frame in maps.frames.get(track.kind, []):
+        w = working_frame(frames, frame)
+        mask = track.masks.get(w)
+        if mask is None or not mask.any() or frames.source_indices[w] != frame:
+            continue
+        prob = cv2.resize(maps.on(track.kind, frame), mask.shape[::-1], interpolation=cv2.INTER_LINEAR)
+        values[w] = float(prob[mask].mean())
+    return values
+
+
+def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str, FrameSet],
+          features: dict[str, FeatureSet], motion_conf: dict) -> list[Proposal]:
     """Candidates linked across neighbouring keyframes into proposals (confirmed or rejected), ids assigned."""
     parent = list(range(len(found)))
 
@@ -199,7 +267,8 @@ def group(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], featu
         score = max(c.score for c in members)
         vetoes = [c.veto for c in members if c.veto is not None]
         veto = float(np.mean(vetoes)) if vetoes else 0.0
-        confirmed = (len(seen) >= conf["confirm_frames"] or score >= conf["confirm_score"]) and veto < conf["veto"]
+        confirmed = (len(seen) >= needed(conf, maps, best.kind) or score >= conf["confirm_score"]) and \
+            veto < conf["veto"]
         status = ("confirmed" if confirmed else
                   f"rejected: the place of a disappeared object (auxiliary → query {veto:.2f})" if veto >= conf["veto"]
                   else f"rejected: seen on {len(seen)} keyframe(s), best mean probability {score:.2f} < "
@@ -249,8 +318,9 @@ class ProposalSource(MaskSource):
         return None
 
     def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
-        found = candidates(self.conf, self.recordings, self.work / "proposals" / "candidates.json", self.progress)
-        self.proposals = group(self.conf, found, frames, self.features, self.propagate_conf)
+        maps = change_maps(self.conf, self.recordings, self.work / "proposals" / "change_maps.npz", self.progress)
+        self.proposals = group(self.conf, candidates(self.conf, maps), maps, frames, self.features,
+                               self.propagate_conf)
         proposed = {p.id: p for p in self.proposals if p.confirmed}
         corrections = {o.id: o for o in self.prompts.objects if o.id in proposed}
         people = self._source(Prompts([o for o in self.prompts.objects if o.id not in proposed], self.prompts.remove))
@@ -270,17 +340,18 @@ class ProposalSource(MaskSource):
                     p.status = "confirmed, corrected by the prompts file"
                 objects.append(prompt)
         machine = self._source(Prompts(objects))
-        proposed_tracks = self._merged(machine.tracks(frames), proposed, frames)
+        proposed_tracks = self._merged(machine.tracks(frames), proposed, frames, maps)
         for t in proposed_tracks:
             t.source = "proposal (vscdnet)" + (", corrected by a prompt" if t.id in corrections else "")
         self.recomputed = people.recomputed + machine.recomputed
         return tracks + proposed_tracks
 
-    def _merged(self, tracks: list[ObjectTrack], proposed: dict[int, Proposal],
-                frames: dict[str, FrameSet]) -> list[ObjectTrack]:
+    def _merged(self, tracks: list[ObjectTrack], proposed: dict[int, Proposal], frames: dict[str, FrameSet],
+                maps: ChangeMaps) -> list[ObjectTrack]:
         """Tracks of one object proposed twice merged (mean mask IoU ≥ ``merge_iou`` on their common frames);
-        rejected candidates lying on a track count as its sightings; objects seen on fewer than
-        ``confirm_frames`` keyframes in all are rejected."""
+        rejected candidates lying on a track count as its sightings; objects seen on fewer than :func:`needed`
+        keyframes in all, or whose mask VSCDNet marks on fewer than half of their keyframes, are rejected; a
+        person's correction keeps an object."""
         kept: list[ObjectTrack] = []
         for t in sorted(tracks, key=lambda t: -len(t.masks)):
             same = next((k for k in kept if k.kind == t.kind and k.recording == t.recording
@@ -301,10 +372,18 @@ class ProposalSource(MaskSource):
         out = []
         for t in sorted(kept, key=lambda t: t.id):
             p = proposed[t.id]
-            if len(p.frames) >= self.conf["confirm_frames"] or "corrected" in p.status:
+            values = keyframe_evidence(t, maps, frames[t.recording])
+            marked = [v >= self.conf["min_evidence"] for v in values.values()]
+            p.evidence = float(np.mean(marked)) if marked else None
+            if "corrected" in p.status:
                 out.append(t)
-            else:
+            elif len(p.frames) < needed(self.conf, maps, t.kind):
                 p.confirmed, p.status = False, f"rejected: seen on {len(p.frames)} keyframe(s) only"
+            elif p.evidence is not None and p.evidence < 0.5:
+                p.confirmed, p.status = False, (f"rejected: mostly unchanged (VSCDNet marks its mask on "
+                                                f"{sum(marked)} of {len(marked)} keyframes)")
+            else:
+                out.append(t)
         return out
 
     def record(self) -> dict:

@@ -6,7 +6,7 @@
                                    the majority vote (query/warped/<id>/<k>)
     query/candidates, proposals    the automatic proposals: on their query keyframes their boxes
                                    (confirmed and rejected), and a table of every candidate group
-                                   (kind, frames, box, score, status)
+                                   (kind, frames, box, score, evidence, status)
     auxiliary/…, reference/…       the matched frame of each recording with the objects' masks there
     metrics/per_frame/…            match confidence, label area, flag count; metrics/inliers/…:
                                    a reviewer scrolls the time series to the bad frames
@@ -66,10 +66,12 @@ def _blueprint(targets: list[str], has_3d: bool, has_proposals: bool = False):
 
 
 def _proposal_table(record: dict) -> str:
-    rows = ["| id | kind | seen in | frames | box (source px) | score | status |", "|---|---|---|---|---|---|---|"]
+    rows = ["| id | kind | seen in | frames | box (source px) | score | evidence | status |",
+            "|---|---|---|---|---|---|---|---|"]
     for c in record["candidates"]:
+        evidence = "-" if c.get("evidence") is None else f"{c['evidence']:.2f}"
         rows.append(f"| {c['id'] or '-'} | {c['kind']} | {c['recording']} | {', '.join(map(str, c['frames']))} | "
-                    f"{', '.join(f'{v:.0f}' for v in c['box'])} | {c['score']:.2f} | {c['status']} |")
+                    f"{', '.join(f'{v:.0f}' for v in c['box'])} | {c['score']:.2f} | {evidence} | {c['status']} |")
     return f"Proposals ({record['method']}, model {record['model']})\n\n" + "\n".join(rows)
 
 
