@@ -16,7 +16,7 @@ from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
 from annotator.ingest import FrameSet
 from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, change_maps,
-                                        confs, keyframe_evidence, regions)
+                                        confs, keyframe_evidence, needed, regions)
 from annotator.label.tracks import ObjectTrack
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
@@ -84,6 +84,17 @@ def test_objects_vscdnet_marks_on_fewer_than_half_their_keyframes_are_rejected_u
     assert "1 of 3 keyframes" in proposed[129].status
     assert proposed[128].evidence == 1.0 and proposed[131].evidence == 0.5
     assert abs(proposed[129].record()["evidence"] - 1 / 3) < 1e-3
+
+
+def test_confirmation_asks_fewer_keyframes_of_a_recording_that_has_few():
+    def maps(n: int) -> ChangeMaps:
+        return ChangeMaps(0.5, {"appeared": list(range(n))}, {"appeared": np.zeros((n, 4, 4), np.uint8)})
+
+    conf = confs["vscdnet"]
+    assert conf["keyframes"] == 32 and conf["confirm_frames"] == 3
+    assert [needed(conf, maps(n), "appeared") for n in (4, 6, 16, 26, 28, 32)] == [2, 2, 2, 2, 3, 3]  # ObChange: 4-6
+    assert needed(dict(conf, confirm_frames=5), maps(16), "appeared") == 2  # never below 2
+    assert needed(dict(conf, confirm_frames=5), maps(32), "appeared") == 5
 
 
 def test_change_maps_are_cached_on_the_recordings_and_the_model(tmp_path, monkeypatch):
