@@ -15,8 +15,8 @@ from annotator.io.atomic import write_json
 from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
 from annotator.ingest import FrameSet
-from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, change_maps,
-                                        confs, keyframe_evidence, needed, regions)
+from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, candidates,
+                                        change_maps, confs, keyframe_evidence, needed, regions)
 from annotator.label.tracks import ObjectTrack
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
@@ -84,6 +84,22 @@ def test_objects_vscdnet_marks_on_fewer_than_half_their_keyframes_are_rejected_u
     assert "1 of 3 keyframes" in proposed[129].status
     assert proposed[128].evidence == 1.0 and proposed[131].evidence == 0.5
     assert abs(proposed[129].record()["evidence"] - 1 / 3) < 1e-3
+
+
+def test_an_appeared_region_touching_a_disappeared_objects_place_is_cut_to_the_appeared_part():
+    prob = np.zeros((3, 100, 200), np.uint8)
+    prob[:, 20:60, 20:120] = 240  # one region: an appeared object (x 20-80) touching a disappeared one's place
+    prob[:, 70:90, 150:190] = 240  # the place of a disappeared object alone
+    veto = np.zeros_like(prob)
+    veto[:, 20:60, 80:120] = 250
+    veto[:, 70:90, 150:190] = 250
+    maps = ChangeMaps(0.5, {"appeared": [0, 1, 2], "veto": [0, 1, 2]}, {"appeared": prob, "veto": veto})
+    found = candidates(confs["vscdnet"], maps)
+    assert len(found) == 6 and all(c.kind == "appeared" and c.recording == "query" for c in found)
+    cut = [c for c in found if c.box[0] == 20]
+    assert len(cut) == 3 and all(c.box == (20.0, 20.0, 80.0, 60.0) and c.veto == 0 for c in cut)
+    place = [c for c in found if c.box[0] == 150]
+    assert all(c.box == (150.0, 70.0, 190.0, 90.0) and c.veto > confs["vscdnet"]["veto"] for c in place)
 
 
 def test_confirmation_asks_fewer_keyframes_of_a_recording_that_has_few():

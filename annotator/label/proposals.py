@@ -194,14 +194,23 @@ def change_maps(conf: dict, recordings: dict[str, Path], cache: Path, progress: 
 def candidates(conf: dict, maps: ChangeMaps) -> list[Candidate]:
     """Every keyframe region of the appeared and disappeared runs. VSCDNet marks on a query frame both what
     appeared and where something disappeared; an appeared candidate gets the mean probability of the veto run
-    over its region (high: the place of a disappeared object, which the auxiliary recording still shows)."""
+    over its region (high: the place of a disappeared object, which the auxiliary recording still shows). A
+    region the veto run marks only in part (an appeared object touching a disappeared one's place) is cut to
+    its unmarked pixels, so that its box holds the appeared object alone."""
     found = []
     for kind, (_, query) in ROLES.items():
         for frame in maps.frames.get(kind, []):
+            prob = maps.on(kind, frame)
             against = maps.on("veto", frame) if kind == "appeared" else None
-            for box, area, score, pixels in regions(maps.on(kind, frame), maps.threshold, conf["min_area"]):
-                found.append(Candidate(kind, query, frame, box, area, score,
-                                       None if against is None else float(against[pixels].mean())))
+            for box, area, score, pixels in regions(prob, maps.threshold, conf["min_area"]):
+                if against is None:
+                    found.append(Candidate(kind, query, frame, box, area, score))
+                    continue
+                veto = float(against[pixels].mean())
+                parts = [] if veto >= conf["veto"] else \
+                    regions(np.where(pixels & (against < maps.threshold), prob, 0), maps.threshold, conf["min_area"])
+                for box, area, score, part in parts or [(box, area, score, pixels)]:
+                    found.append(Candidate(kind, query, frame, box, area, score, float(against[part].mean())))
     return found
 
 
