@@ -5,6 +5,7 @@ the labels say what was proposed, confirmed and rejected; scoring VSCDNet on its
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from rerun.chunk import RrdReader
@@ -16,7 +17,7 @@ from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
 from annotator.ingest import FrameSet
 from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, candidates,
-                                        change_maps, confs, keyframe_evidence, needed, regions)
+                                        change_maps, confs, keyframe_evidence, needed, regions, separate)
 from annotator.label.tracks import ObjectTrack
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
@@ -102,6 +103,32 @@ def test_an_appeared_region_touching_a_disappeared_objects_place_is_cut_to_the_a
     assert all(c.box == (150.0, 70.0, 190.0, 90.0) and c.veto > confs["vscdnet"]["veto"] for c in place)
 
 
+def _two_objects_frame(tmp_path: Path) -> FrameSet:
+    """One working frame (160 × 120, its own source size): a red and a blue block a little apart on grey."""
+    image = np.full((120, 160, 3), 128, np.uint8)
+    image[40:80, 30:70] = (200, 30, 30)
+    image[40:80, 80:120] = (30, 30, 200)
+    root = tmp_path / "frames"
+    root.mkdir()
+    cv2.imwrite(str(root / "000000.png"), image[..., ::-1])
+    return FrameSet("auxiliary", root, "aux.mp4", [0], (160, 120), (160, 120), 15.0, 1)
+
+
+def test_a_region_holding_two_objects_is_split_into_one_candidate_each(tmp_path):
+    frames = {"auxiliary": _two_objects_frame(tmp_path)}
+    both = np.zeros((120, 160), bool)
+    both[38:82, 28:122] = True  # VSCDNet's blob over both blocks and the gap
+    one = np.zeros((120, 160), bool)
+    one[40:80, 30:70] = True
+    blob = Candidate("disappeared", "auxiliary", 0, (28.0, 38.0, 122.0, 82.0), float(both.mean()), 0.9, pixels=both)
+    single = Candidate("disappeared", "auxiliary", 0, (30.0, 40.0, 70.0, 80.0), float(one.mean()), 0.9, pixels=one)
+    parts = separate(confs["vscdnet"], [blob], frames, "bundled")
+    assert len(parts) == 2 and all(p.kind == "disappeared" and p.frame == 0 and p.score == 0.9 for p in parts)
+    boxes = sorted(p.box for p in parts)
+    assert box_iou(boxes[0], (30, 40, 70, 80)) > 0.8 and box_iou(boxes[1], (80, 40, 120, 80)) > 0.8
+    assert separate(confs["vscdnet"], [single], frames, "bundled") == [single]  # one object: kept as it is
+
+
 def test_confirmation_asks_fewer_keyframes_of_a_recording_that_has_few():
     def maps(n: int) -> ChangeMaps:
         return ChangeMaps(0.5, {"appeared": list(range(n))}, {"appeared": np.zeros((n, 4, 4), np.uint8)})
@@ -152,7 +179,7 @@ def test_pair_without_prompts_proposes_the_changed_objects_and_a_prompts_file_wi
     assert any(c["status"].startswith("rejected") for c in candidates)  # kept for the reviewer
     assert all(c["evidence"] >= confs["vscdnet"]["min_evidence"] for c in candidates if c["status"] == "confirmed")
     scored = eval_labels.score_pair(EXAMPLE, out / "labels", [])
-    assert scored["object_recall"] >= 0.6 and scored["f1"] >= 0.6  # measured: 0.83 and 0.71
+    assert scored["object_recall"] >= 0.6 and scored["f1"] >= 0.6  # measured: 1.00, 0.84 (before the split: 0.83, 0.71)
 
     entities = {chunk.entity_path for chunk in RrdReader(out / "review.rrd").stream()}
     assert "/proposals" in entities and "/query/candidates" in entities

@@ -11,12 +11,13 @@ roles.
   keyframes, what the reference does not hold (cross-view).
 
 Each keyframe's mask (the model's calibrated threshold, regions ≥ ``min_area`` of the frame) gives
-one candidate box per region. Candidates on neighbouring keyframes of one recording are the same
-object when the feature motion between the two frames carries one box onto the other (box IoU ≥
-``link_iou``). A group is **confirmed** when it is seen on ≥ ``confirm_frames`` keyframes (fewer on a
-recording with fewer keyframes than ``keyframes``: :func:`needed`) or once
-with a mean probability ≥ ``confirm_score``; it becomes an object prompted by one box on the
-keyframe where it is largest, and is propagated like a person's prompt. A propagated object is then
+one candidate box per region — per object where the segmenter finds several objects in one region
+(:func:`separate`: VSCDNet's blobs run neighbouring changed objects together). Candidates on
+neighbouring keyframes of one recording are the same object when the feature motion between the two
+frames carries one box onto the other (box IoU ≥ ``link_iou``). A group is **confirmed** when it is
+seen on ≥ ``confirm_frames`` keyframes (fewer on a recording with fewer keyframes than ``keyframes``:
+:func:`needed`) or once with a mean probability ≥ ``confirm_score``; it becomes an object prompted by
+a box on every keyframe it was seen on, and is propagated like a person's prompt. A propagated object is then
 checked against the evidence once more (:func:`keyframe_evidence`): where VSCDNet marks its mask
 (mean probability inside ≥ ``min_evidence``) on fewer than half of its keyframes, the segmenter has
 taken an unchanged thing — a wall a false alarm touched, an unchanged object next to a loose box — and
@@ -45,10 +46,12 @@ from annotator.matching.features import FeatureSet
 from annotator.metrics import iou
 
 confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "link_iou": 0.3, "link_gap": 2,
-                     "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "min_evidence": 0.5, "merge_iou": 0.5,
-                     "first_id": 128, "max_objects": 128}}
+                     "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "min_evidence": 0.5, "split_seeds": 4,
+                     "split_gap": 0.25, "split_inside": 0.7, "merge_iou": 0.5, "first_id": 128, "max_objects": 128}}
 # confirm_frames 3, chosen on validation pairs (seeds 4 000 000…, VSCDNet's validation split): against 2, object
 # precision 0.670 -> 0.773 at the same recall 0.733, frame F1 0.818 -> 0.836 (4: 0.692 recall; 5: F1 0.802).
+# split_*: set before measuring, not tuned; the split raised object recall on every set (validation 0.80 -> 0.87,
+# test seed 0 0.68 -> 0.79, seed 1 0.74 -> 0.77, hard 0.49 -> 0.55)
 # min_evidence 0.5 and "fewer than half of its keyframes": majority rules, not tuned (true objects' values overlap
 # invented ones' between 0.45 and 0.9). On 6 validation pairs object precision 0.770 -> 0.787 at the same recall
 # and F1; the median of the values (< 0.5) did slightly better there (0.796) but rejects true objects whose track
@@ -68,6 +71,7 @@ class Candidate:
     area: float  # share of the frame
     score: float  # mean change probability inside the region
     veto: float | None = None  # appeared: mean probability of the auxiliary → query run there (a disappeared place)
+    pixels: np.ndarray | None = field(default=None, repr=False, compare=False)  # the region, at the map's size
 
 
 @dataclass
@@ -204,14 +208,63 @@ def candidates(conf: dict, maps: ChangeMaps) -> list[Candidate]:
             against = maps.on("veto", frame) if kind == "appeared" else None
             for box, area, score, pixels in regions(prob, maps.threshold, conf["min_area"]):
                 if against is None:
-                    found.append(Candidate(kind, query, frame, box, area, score))
+                    found.append(Candidate(kind, query, frame, box, area, score, pixels=pixels))
                     continue
                 veto = float(against[pixels].mean())
                 parts = [] if veto >= conf["veto"] else \
                     regions(np.where(pixels & (against < maps.threshold), prob, 0), maps.threshold, conf["min_area"])
                 for box, area, score, part in parts or [(box, area, score, pixels)]:
-                    found.append(Candidate(kind, query, frame, box, area, score, float(against[part].mean())))
+                    found.append(Candidate(kind, query, frame, box, area, score, float(against[part].mean()), part))
     return found
+
+
+def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], segmenter: str) -> list[Candidate]:
+    """A region that holds several objects (VSCDNet marks two neighbouring changed objects as one blob) split
+    into one candidate per object: the segmenter is clicked at the region's distance-transform peaks (at most
+    ``split_seeds``, ``split_gap`` of the region's size apart), and each distinct mask that lies mostly inside
+    the region (≥ ``split_inside`` of its pixels) becomes a candidate; a region with fewer than two stays."""
+    from skimage.feature import peak_local_max
+
+    from annotator.segment.predictor import Predictor
+
+    predictor, embedded, out = None, None, []
+    for c in found:
+        fs = frames[c.recording]
+        w = working_frame(fs, c.frame)
+        if c.pixels is None or fs.source_indices[w] != c.frame:
+            out.append(c)
+            continue
+        region = cv2.resize(c.pixels.astype(np.uint8), fs.size, interpolation=cv2.INTER_NEAREST)
+        depth = cv2.distanceTransform(region, cv2.DIST_L2, 5)
+        peaks = peak_local_max(depth, min_distance=max(2, int(conf["split_gap"] * np.sqrt(region.sum()))),
+                               threshold_abs=2.0, num_peaks=conf["split_seeds"], exclude_border=False)
+        if len(peaks) < 2:
+            out.append(c)
+            continue
+        if predictor is None:
+            predictor = Predictor(segmenter)
+        if embedded != (c.recording, w):
+            predictor.set_image(np.ascontiguousarray(fs.image(w)))
+            embedded = (c.recording, w)
+        inside = cv2.dilate(region, np.ones((5, 5), np.uint8)).astype(bool)
+        masks = []
+        for y, x in peaks:
+            pred = predictor.predict(point_coords=np.array([[x, y]], np.float32), point_labels=np.ones(1, np.float32),
+                                     multimask_output=predictor.multimask_for(None))
+            mask = pred.masks[pred.best]
+            big = mask.sum() >= conf["min_area"] * mask.size
+            if big and (mask & inside).sum() >= conf["split_inside"] * mask.sum() and all(iou(mask, m) < 0.5
+                                                                                          for m in masks):
+                masks.append(mask)
+        if len(masks) < 2:
+            out.append(c)
+            continue
+        sx, sy = fs.source_size[0] / fs.size[0], fs.source_size[1] / fs.size[1]
+        for mask in masks:
+            x0, y0, x1, y1 = box_of(mask)
+            out.append(Candidate(c.kind, c.recording, c.frame, (x0 * sx, y0 * sy, x1 * sx, y1 * sy),
+                                 float(mask.mean()), c.score, c.veto))
+    return out
 
 
 def needed(conf: dict, maps: ChangeMaps, kind: str) -> int:
@@ -328,8 +381,8 @@ class ProposalSource(MaskSource):
 
     def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
         maps = change_maps(self.conf, self.recordings, self.work / "proposals" / "change_maps.npz", self.progress)
-        self.proposals = group(self.conf, candidates(self.conf, maps), maps, frames, self.features,
-                               self.propagate_conf)
+        found = separate(self.conf, candidates(self.conf, maps), frames, self.segmenter)
+        self.proposals = group(self.conf, found, maps, frames, self.features, self.propagate_conf)
         proposed = {p.id: p for p in self.proposals if p.confirmed}
         corrections = {o.id: o for o in self.prompts.objects if o.id in proposed}
         people = self._source(Prompts([o for o in self.prompts.objects if o.id not in proposed], self.prompts.remove))
