@@ -218,11 +218,13 @@ def candidates(conf: dict, maps: ChangeMaps) -> list[Candidate]:
     return found
 
 
-def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], segmenter: str) -> list[Candidate]:
+def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], segmenter: str,
+             restrict: bool = True) -> list[Candidate]:
     """A region that holds several objects (VSCDNet marks two neighbouring changed objects as one blob) split
     into one candidate per object: the segmenter is clicked at the region's distance-transform peaks (at most
     ``split_seeds``, ``split_gap`` of the region's size apart), and each distinct mask that lies mostly inside
-    the region (≥ ``split_inside`` of its pixels) becomes a candidate; a region with fewer than two stays."""
+    the region (≥ ``split_inside`` of its pixels) becomes a candidate; a region with fewer than two stays.
+    ``restrict``: the segmenter's masks cut to what the click allows, as in propagation."""
     from skimage.feature import peak_local_max
 
     from annotator.segment.predictor import Predictor
@@ -242,7 +244,7 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
             out.append(c)
             continue
         if predictor is None:
-            predictor = Predictor(segmenter)
+            predictor = Predictor(segmenter, restrict=restrict)
         if embedded != (c.recording, w):
             predictor.set_image(np.ascontiguousarray(fs.image(w)))
             embedded = (c.recording, w)
@@ -252,9 +254,9 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
             pred = predictor.predict(point_coords=np.array([[x, y]], np.float32), point_labels=np.ones(1, np.float32),
                                      multimask_output=predictor.multimask_for(None))
             mask = pred.masks[pred.best]
-            big = mask.sum() >= conf["min_area"] * mask.size
-            if big and (mask & inside).sum() >= conf["split_inside"] * mask.sum() and all(iou(mask, m) < 0.5
-                                                                                          for m in masks):
+            inside_share = (mask & inside).sum() / max(int(mask.sum()), 1)
+            if mask.sum() >= conf["min_area"] * mask.size and inside_share >= conf["split_inside"] \
+                    and all(iou(mask, m) < 0.5 for m in masks):
                 masks.append(mask)
         if len(masks) < 2:
             out.append(c)
@@ -381,7 +383,8 @@ class ProposalSource(MaskSource):
 
     def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
         maps = change_maps(self.conf, self.recordings, self.work / "proposals" / "change_maps.npz", self.progress)
-        found = separate(self.conf, candidates(self.conf, maps), frames, self.segmenter)
+        found = separate(self.conf, candidates(self.conf, maps), frames, self.segmenter,
+                         self.propagate_conf["restrict_masks"])
         self.proposals = group(self.conf, found, maps, frames, self.features, self.propagate_conf)
         proposed = {p.id: p for p in self.proposals if p.confirmed}
         corrections = {o.id: o for o in self.prompts.objects if o.id in proposed}
