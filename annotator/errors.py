@@ -1,5 +1,7 @@
 """The one exception type for bad input: its message is shown to the user as a single line."""
 
+import zipfile
+
 
 class InputError(Exception):
     """Bad user input (a missing or corrupt file, an unusable setting): names the input and
@@ -13,5 +15,5 @@ def warn(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
 
-CACHE_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError)
+CACHE_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile)
 """What reading a truncated or malformed cache file raises (numpy, json, zipfile): recompute it."""

@@ -233,6 +233,23 @@ def test_corrupt_caches_are_recomputed_saying_so(tiny_pair, tmp_path, capsys):
     assert chain.match_rows(again, "auxiliary") == rows
 
 
+def test_a_damaged_npz_cache_is_recomputed(tiny_pair, tmp_path, capsys):
+    from annotator.label.tracks import ObjectTrack
+    from annotator.matching import chain
+
+    damaged = b"PK\x03\x04 not a zip archive"  # numpy raises zipfile.BadZipFile: no OSError, no ValueError
+    (tmp_path / "track.npz").write_bytes(damaged)
+    assert ObjectTrack.load(tmp_path / "track.npz", "key", ObjectTrack(1, "appeared", "query")) is None
+    recs = {"query": tiny_pair / "query.mp4", "auxiliary": tiny_pair / "auxiliary.mp4"}
+    first = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
+    rows = chain.match_rows(first, "auxiliary")
+    (tmp_path / "matches" / "query_to_auxiliary.verified.npz").write_bytes(damaged)
+    capsys.readouterr()
+    again = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
+    assert "corrupt match cache" in capsys.readouterr().err
+    assert chain.match_rows(again, "auxiliary") == rows
+
+
 def test_malformed_meta_and_wrong_onnx_encoder(tiny_pair, tmp_path, capsys):
     pair = tmp_path / "pair"
     shutil.copytree(tiny_pair, pair)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from annotator.errors import CACHE_ERRORS
 from annotator.ingest import FrameSet
 from annotator.io.atomic import atomic_file
 
@@ -60,7 +61,7 @@ class ObjectTrack:
             n = shape[0] * shape[1]
             masks = {int(f): np.unpackbits(b)[:n].reshape(shape).astype(bool) for f, b in zip(d["frames"], d["bits"])}
             meta = json.loads(str(d["meta"]))
-        except (OSError, ValueError, KeyError, EOFError):
+        except CACHE_ERRORS:
             return None
         scores = {int(f): float(s) for f, s in zip(d["frames"], d["scores"])}
         return cls(base.id, base.kind, base.recording, masks, scores, base.source, meta["prompt_frames"],
