@@ -17,8 +17,10 @@ from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
 from annotator.ingest import FrameSet
 from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, candidates,
-                                        change_maps, confs, keyframe_evidence, needed, regions, separate)
+                                        change_maps, confs, keyframe_evidence, needed, regions, separate,
+                                        unmarked)
 from annotator.label.tracks import ObjectTrack
+from annotator.label.union import UNMARKED
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
 RUN = ["--query", str(EXAMPLE / "query.mp4"), "--aux", str(EXAMPLE / "auxiliary.mp4"), "--ref",
@@ -52,6 +54,14 @@ def _track(oid: int, masks: dict[int, slice]) -> ObjectTrack:
         track.masks[w][10:40, cols] = True
         track.scores[w] = 0.9
     return track
+
+
+def test_frames_nearest_to_an_unmarked_keyframe_are_flagged_for_review():
+    maps, frames = _maps_and_frames()
+    track = _track(1, {w: slice(60, 90) for w in range(11)})  # right half: marked only on keyframe 10 (working 5)
+    values = keyframe_evidence(track, maps, frames)
+    assert unmarked(track, values, 0.5) == {0, 1, 2, 8, 9, 10}  # 3-7 lie nearest to working frame 5
+    assert unmarked(track, {}, 0.5) == set()
 
 
 def test_evidence_is_the_change_probability_inside_the_mask_on_each_keyframe():
@@ -178,6 +188,10 @@ def test_pair_without_prompts_proposes_the_changed_objects_and_a_prompts_file_wi
     assert {c["id"] for c in candidates if c["status"] == "confirmed"} == set(objects)
     assert any(c["status"].startswith("rejected") for c in candidates)  # kept for the reviewer
     assert all(c["evidence"] >= confs["vscdnet"]["min_evidence"] for c in candidates if c["status"] == "confirmed")
+    for q, rec in enumerate(index["frames"]):  # the reviewer's flag where VSCDNet does not mark an object's mask
+        for oid, detail in rec["details"].items():
+            if objects[int(oid)]["kind"] == "appeared":
+                assert (UNMARKED in detail["flags"]) == (q in objects[int(oid)].get("unmarked_frames", []))
     scored = eval_labels.score_pair(EXAMPLE, out / "labels", [])
     assert scored["object_recall"] >= 0.6 and scored["f1"] >= 0.6  # measured: 1.00, 0.84 (before the split: 0.83, 0.71)
 

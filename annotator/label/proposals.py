@@ -293,6 +293,15 @@ def keyframe_evidence(track: ObjectTrack, maps: ChangeMaps, frames: FrameSet) ->
     return values
 
 
+def unmarked(track: ObjectTrack, values: dict[int, float], min_evidence: float) -> set[int]:
+    """The track's working frames whose nearest evidence keyframe VSCDNet does not mark (< ``min_evidence``):
+    flagged for the reviewer (propagation may have carried the track onto something unchanged)."""
+    if not values:
+        return set()
+    keys = np.array(sorted(values))
+    return {f for f in track.masks if values[int(keys[np.abs(keys - f).argmin()])] < min_evidence}
+
+
 def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str, FrameSet],
           features: dict[str, FeatureSet], motion_conf: dict) -> list[Proposal]:
     """Candidates linked across neighbouring keyframes into proposals (confirmed or rejected), ids assigned."""
@@ -448,6 +457,7 @@ class ProposalSource(MaskSource):
                 p.confirmed, p.status = False, (f"rejected: mostly unchanged (VSCDNet marks its mask on "
                                                 f"{sum(marked)} of {len(marked)} keyframes)")
             else:
+                t.unmarked = unmarked(t, values, self.conf["min_evidence"])
                 out.append(t)
         return out
 

@@ -32,12 +32,16 @@ class ObjectTrack:
     prompt_frames: list[int] = field(default_factory=list)  # working frames a person prompted
     stops: list[str] = field(default_factory=list)  # why propagation ended, each way
     label: str = ""
+    unmarked: set[int] = field(default_factory=set)  # proposals: frames where VSCDNet does not mark the mask
 
     def record(self) -> dict:
         """What labels.json says of the object."""
-        return {"kind": self.kind, "label": self.label or f"object {self.id}", "recording": self.recording,
-                "source": self.source, "frames_segmented": len(self.masks), "prompt_frames": self.prompt_frames,
-                "propagation_stopped": self.stops}
+        record = {"kind": self.kind, "label": self.label or f"object {self.id}", "recording": self.recording,
+                  "source": self.source, "frames_segmented": len(self.masks), "prompt_frames": self.prompt_frames,
+                  "propagation_stopped": self.stops}
+        if self.unmarked:
+            record["unmarked_frames"] = sorted(self.unmarked)
+        return record
 
     def save(self, path: Path, key: str) -> None:
         frames = sorted(self.masks)

@@ -6,7 +6,9 @@ neighbourhood), each mask warped into the query frame (``auto``: by parallax, ho
 plane or visual hull; ``homography``: 2-D only; ``colmap``: 3-D only), and the label keeps the
 pixels most warps agree on (a strict majority: both of two, two of three), so one bad warp does
 not make a bad label. Every frame and object records its sources, warp modes, a confidence and
-flags: no reliable match, warp rejected, sources disagree, cut by the border, low predicted IoU.
+flags: no reliable match, warp rejected, sources disagree, cut by the border, low predicted IoU, not
+marked by VSCDNet (a proposed object's mask there, or in a warp's source frame, is mostly unchanged
+to VSCDNet: propagation may have left the object).
 
 Writes ``<out>/labels/`` (the layout ``annotate score`` reads; frames at the query's own
 resolution) and returns the per-frame records the review logs.
@@ -35,6 +37,7 @@ confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou"
 # gets the object's warps, each with its own reliability checks, and the flag "weak match"
 WARPS = ("auto", "homography", "colmap")
 COLMAP_MODES = ("colmap-hull", "colmap-plane")
+UNMARKED = "not marked by VSCDNet"
 
 
 @dataclass
@@ -113,6 +116,8 @@ class _Disappeared:
         score = min(track.scores.get(j, 1.0) for j in sources)
         if score < conf["low_iou"]:
             flags.append("low predicted IoU")
+        if any(j in track.unmarked for j in sources):
+            flags.append(UNMARKED)
         confidence = frame_match.confidence * (agreement if len(warped) > 1 else 0.5) * score
         return mask, {"sources": rows, "agreement": round(agreement, 3), "confidence": round(confidence, 3),
                       "flags": flags, "warped": warped}
@@ -141,7 +146,8 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
                     if q not in t.masks:
                         continue
                     flags = (["low predicted IoU"] if t.scores[q] < conf["low_iou"] else []) + \
-                        (["cut by the border"] if touches_border(t.masks[q]) else [])
+                        (["cut by the border"] if touches_border(t.masks[q]) else []) + \
+                        ([UNMARKED] if q in t.unmarked else [])
                     ids[t.masks[q] & (ids == 0)] = t.id
                     rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
                                             "sources": [{"frame": frame, "mode": "segmented in the query",
