@@ -40,7 +40,7 @@ from annotator.ingest import FrameSet
 from annotator.io.atomic import atomic_file
 from annotator.io.recording import fingerprint
 from annotator.label.prompts import FramePrompt, ObjectPrompt, Prompts
-from annotator.label.propagate import Motion, PromptSource, box_of, working_frame
+from annotator.label.propagate import Motion, PromptSource, _predict, box_of, working_frame
 from annotator.label.tracks import MaskSource, ObjectTrack
 from annotator.matching.features import FeatureSet
 from annotator.metrics import iou
@@ -107,6 +107,20 @@ def _overlap(a: ObjectTrack, b: ObjectTrack) -> float:
     """Mean mask IoU of two tracks on the frames both hold (0 when none)."""
     common = sorted(set(a.masks) & set(b.masks))
     return float(np.mean([iou(a.masks[f], b.masks[f]) for f in common])) if common else 0.0
+
+
+def _scale_box(box, fs: FrameSet, to_source: bool) -> tuple[float, float, float, float]:
+    """A box from working to source pixels of ``fs`` (``to_source``) or back."""
+    sx, sy = fs.source_size[0] / fs.size[0], fs.source_size[1] / fs.size[1]
+    if not to_source:
+        sx, sy = 1 / sx, 1 / sy
+    return box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
+
+
+def _keyframe_working(fs: FrameSet, frame: int) -> int | None:
+    """The working frame that is source ``frame`` itself (None where the working frames skip it)."""
+    w = working_frame(fs, frame)
+    return w if fs.source_indices[w] == frame else None
 
 
 def box_iou(a, b) -> float:
@@ -232,8 +246,8 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
     predictor, embedded, out = None, None, []
     for c in found:
         fs = frames[c.recording]
-        w = working_frame(fs, c.frame)
-        if c.pixels is None or fs.source_indices[w] != c.frame:
+        w = _keyframe_working(fs, c.frame)
+        if c.pixels is None or w is None:
             out.append(c)
             continue
         region = cv2.resize(c.pixels.astype(np.uint8), fs.size, interpolation=cv2.INTER_NEAREST)
@@ -251,9 +265,7 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
         inside = cv2.dilate(region, np.ones((5, 5), np.uint8)).astype(bool)
         masks = []
         for y, x in peaks:
-            pred = predictor.predict(point_coords=np.array([[x, y]], np.float32), point_labels=np.ones(1, np.float32),
-                                     multimask_output=predictor.multimask_for(None))
-            mask = pred.masks[pred.best]
+            mask, _ = _predict(predictor, FramePrompt(w, points=((float(x), float(y)),), labels=(1,)))
             inside_share = (mask & inside).sum() / max(int(mask.sum()), 1)
             if mask.sum() >= conf["min_area"] * mask.size and inside_share >= conf["split_inside"] \
                     and all(iou(mask, m) < 0.5 for m in masks):
@@ -261,11 +273,8 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
         if len(masks) < 2:
             out.append(c)
             continue
-        sx, sy = fs.source_size[0] / fs.size[0], fs.source_size[1] / fs.size[1]
-        for mask in masks:
-            x0, y0, x1, y1 = box_of(mask)
-            out.append(Candidate(c.kind, c.recording, c.frame, (x0 * sx, y0 * sy, x1 * sx, y1 * sy),
-                                 float(mask.mean()), c.score, c.veto))
+        out += [Candidate(c.kind, c.recording, c.frame, _scale_box(box_of(mask), fs, to_source=True),
+                          float(mask.mean()), c.score, c.veto) for mask in masks]
     return out
 
 
@@ -284,9 +293,9 @@ def keyframe_evidence(track: ObjectTrack, maps: ChangeMaps, frames: FrameSet) ->
     propagation carried onto another object."""
     values = {}
     for frame in maps.frames.get(track.kind, []):
-        w = working_frame(frames, frame)
+        w = _keyframe_working(frames, frame)
         mask = track.masks.get(w)
-        if mask is None or not mask.any() or frames.source_indices[w] != frame:
+        if mask is None or not mask.any():
             continue
         prob = cv2.resize(maps.on(track.kind, frame), mask.shape[::-1], interpolation=cv2.INTER_LINEAR)
         values[w] = float(prob[mask].mean())
@@ -317,16 +326,14 @@ def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str
         members = [i for i, c in enumerate(found) if c.kind == kind and c.recording == rec]
         keyframes = sorted({found[i].frame for i in members})
         fs, motion = frames[rec], Motion(motion_conf, features[rec])
-        sx, sy = fs.size[0] / fs.source_size[0], fs.size[1] / fs.source_size[1]
         for k, a in enumerate(keyframes):
             for b in keyframes[k + 1:k + 1 + conf["link_gap"]]:
                 wa, wb = working_frame(fs, a), working_frame(fs, b)
                 for i in (i for i in members if found[i].frame == a):
-                    x0, y0, x1, y1 = found[i].box
-                    moved, _ = motion.move_box((x0 * sx, y0 * sy, x1 * sx, y1 * sy), wa, wb, fs.size)
+                    moved, _ = motion.move_box(_scale_box(found[i].box, fs, to_source=False), wa, wb, fs.size)
                     if moved is None:
                         continue
-                    moved = (moved[0] / sx, moved[1] / sy, moved[2] / sx, moved[3] / sy)
+                    moved = _scale_box(moved, fs, to_source=True)
                     for j in (j for j in members if found[j].frame == b):
                         if box_iou(moved, found[j].box) >= conf["link_iou"]:
                             parent[root(j)] = root(i)
@@ -382,11 +389,9 @@ class ProposalSource(MaskSource):
         """The id of the first of ``tracks`` whose mask's box on the proposal's frame overlaps its box."""
         fs = frames[p.recording]
         w = working_frame(fs, p.best.frame)
-        sx, sy = fs.source_size[0] / fs.size[0], fs.source_size[1] / fs.size[1]
         for t in tracks:
             b = box_of(t.masks[w]) if t.recording == p.recording and w in t.masks else None
-            if b is not None and box_iou((b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy), p.best.box) >= \
-                    self.conf["link_iou"]:
+            if b is not None and box_iou(_scale_box(b, fs, to_source=True), p.best.box) >= self.conf["link_iou"]:
                 return t.id
         return None
 
