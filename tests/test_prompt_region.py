@@ -1,9 +1,10 @@
-"""Masks cut to what the prompt allows, the leak figure, the distractor reproduction, the
+"""Masks cut to what the prompt allows, their boundaries refined, the leak figure, the distractor reproduction, the
 training's corrective clicks and the worker threads."""
 
 import itertools
 import threading
 
+import cv2
 import numpy as np
 import pytest
 
@@ -58,7 +59,7 @@ class _Leaky(OnnxSegmenter):
 def test_the_predictor_restricts_unless_told_not_to():
     image = np.zeros((100, 200, 3), np.uint8)
     for restrict, far in ((True, False), (False, True)):
-        p = Predictor(_Leaky(), restrict=restrict)
+        p = Predictor(_Leaky(), restrict=restrict, refine=False)
         p.set_image(image)
         pred = p.predict(box=np.array([20, 20, 59, 49], np.float32), multimask_output=False)
         assert pred.masks[0][60:90, 150:190].any() == far and pred.masks[0][20:50, 20:60].all()
@@ -115,7 +116,8 @@ def test_thread_map_keeps_order_reads_ahead_little_and_raises():
 
 
 def test_raw_masks_are_a_different_run():
-    """``annotate pair --unrestricted-masks`` must not reuse a restricted run's finished outputs or object caches."""
+    """``annotate pair --unrestricted-masks`` (or ``--unrefined-masks``) must not reuse a default run's finished
+    outputs or object caches."""
     from pathlib import Path
 
     from annotator.label import propagate
@@ -125,5 +127,136 @@ def test_raw_masks_are_a_different_run():
     inputs = pipeline.Inputs(example / "query.mp4", example / "auxiliary.mp4", example / "reference.mp4")
     raw = pipeline.Inputs(example / "query.mp4", example / "auxiliary.mp4", example / "reference.mp4",
                           restrict_masks=False)
-    assert inputs.key() != raw.key()
+    unrefined = pipeline.Inputs(example / "query.mp4", example / "auxiliary.mp4", example / "reference.mp4",
+                                refine_masks=False)
+    assert len({inputs.key(), raw.key(), unrefined.key()}) == 3
     assert propagate.confs["default"]["restrict_masks"] is True  # part of every object's cache key (its conf)
+    assert propagate.confs["default"]["refine_masks"] is True
+
+
+def _object_scene() -> tuple[np.ndarray, np.ndarray]:
+    """A noisy grey frame with a noisy red block, and the block's exact mask."""
+    rng = np.random.default_rng(1)
+    image = rng.integers(90, 130, (100, 140, 3)).astype(np.uint8)
+    truth = np.zeros((100, 140), bool)
+    truth[30:70, 40:100] = True
+    image[truth] = np.clip(rng.normal((190, 40, 40), 12, (truth.sum(), 3)), 0, 255).astype(np.uint8)
+    return image, truth
+
+
+def test_refinement_moves_the_boundary_to_the_edge_within_its_band():
+    from annotator.metrics import iou
+    from annotator.segment import refine
+
+    image, truth = _object_scene()
+    off = np.zeros_like(truth)
+    off[32:71, 43:98] = True  # the model's mask: 2-3 px short on three sides, 1 px over the bottom
+    assert iou(off, truth) < 0.9
+    out = refine.grabcut(image, off)
+    assert iou(out, truth) > 0.98
+    band = cv2.dilate(off.astype(np.uint8), np.ones((2 * refine.BAND + 3,) * 2, np.uint8)).astype(bool)
+    assert not (out & ~band).any()  # nothing added beyond the band
+    # a negative click is background whatever the colours say; a positive one object
+    held = refine.grabcut(image, off, points=[[60, 50], [41, 31]], labels=[0, 1])
+    assert not held[50, 60] and held[31, 41]
+    assert not refine.grabcut(image, np.zeros_like(truth)).any()
+
+
+class _Short(OnnxSegmenter):
+    """A stand-in model whose mask stops 2-3 px short of the red block of ``_object_scene``."""
+
+    name = "short"
+
+    def embed(self, image):
+        return Embedding({}, image.shape[:2])
+
+    def decode(self, embedding, prompts, multimask):
+        mask = np.zeros((100, 140), bool)
+        mask[32:71, 43:98] = True
+        return [Prediction(mask[None], np.ones(1, np.float32), np.zeros((1, 256, 256), np.float32)) for _ in prompts]
+
+
+def test_the_predictor_refines_unless_told_not_to():
+    from annotator.metrics import iou
+
+    image, truth = _object_scene()
+    box = np.array([38, 28, 101, 71], np.float32)
+    for refine, better in ((True, True), (False, False)):
+        p = Predictor(_Short(), refine=refine)
+        p.set_image(image)
+        mask = p.predict(box=box, multimask_output=False).masks[0]
+        assert (iou(mask, truth) > 0.98) == better
+        p.set_embedding(p.embedding)  # a kept embedding keeps its image: the refinement still reads it
+        assert np.array_equal(p.predict(box=box, multimask_output=False).masks[0], mask)
+    assert not Predictor(_Short(), restrict=False).refine  # raw masks are raw
+
+
+class _Sloppy(OnnxSegmenter):
+    """A stand-in model whose mask is the red block of ``_object_scene`` grown by 2 px, within the prompt's box;
+    it records the boxes it is prompted with."""
+
+    name = "sloppy"
+
+    def __init__(self):
+        self.boxes = []
+
+    def embed(self, image):
+        return Embedding({}, image.shape[:2])
+
+    def decode(self, embedding, prompts, multimask):
+        _, truth = _object_scene()
+        halo = cv2.dilate(truth.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        out = []
+        for p in prompts:
+            self.boxes.append(tuple(float(v) for v in p.box))
+            x0, y0, x1, y1 = (int(round(v)) for v in p.box)
+            mask = np.zeros_like(halo)
+            mask[y0:y1, x0:x1] = halo[y0:y1, x0:x1]
+            out.append(Prediction(mask[None], np.ones(1, np.float32), np.zeros((1, 256, 256), np.float32)))
+        return out
+
+
+class _StillCamera:
+    """Three identical frames of ``_object_scene`` and the same features in each (the camera does not move)."""
+
+    name, size, source_size, source_indices = "query", (140, 100), (140, 100), [0, 1, 2]
+
+    def __init__(self):
+        rng = np.random.default_rng(0)
+        xs, ys = np.meshgrid(np.arange(5, 140, 10), np.arange(5, 100, 10))
+        self.points = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float32)
+        d = rng.normal(size=(len(self.points), 32)).astype(np.float32)
+        self.desc = d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def __len__(self):
+        return 3
+
+    def image(self, f):
+        return _object_scene()[0]
+
+    def keypoints(self, f):
+        return self.points
+
+    def descriptors(self, f):
+        return self.desc
+
+
+def test_a_track_is_carried_by_the_segmenters_own_mask_and_keeps_the_refined_one():
+    """Carried by refined boxes, a track shrinks (each refined box a little tighter than the object's last): the
+    next frame's box prompt must be the box of the model's mask, while the mask kept is the refined one."""
+    from annotator.label import propagate
+    from annotator.label.prompts import FramePrompt, ObjectPrompt
+    from annotator.metrics import iou
+
+    image, truth = _object_scene()
+    model, scene = _Sloppy(), _StillCamera()
+    obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(0, (36, 26, 104, 74)),))
+    conf = dict(propagate.confs["default"], min_matches=4)
+    (track,) = propagate.propagate(conf, Predictor(model, refine=False), scene, scene, [obj], progress=False)
+    assert sorted(track.masks) == [0, 1, 2]
+    assert all(iou(track.masks[f], truth) > 0.98 for f in track.masks)  # refined: the block itself
+    halo_box = (38.0, 28.0, 102.0, 72.0)  # the model's mask: the block grown by 2 px
+    assert model.boxes[1] == pytest.approx(halo_box, abs=0.5) and model.boxes[2] == pytest.approx(halo_box, abs=0.5)
+    unrefined = dict(conf, refine_masks=False)
+    (track,) = propagate.propagate(unrefined, Predictor(_Sloppy(), refine=False), scene, scene, [obj], progress=False)
+    assert all(iou(track.masks[f], truth) < 0.9 for f in track.masks)

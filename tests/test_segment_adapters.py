@@ -57,7 +57,7 @@ def _centroid(mask):
 def test_sam1_resize_normalise_and_pad(models):
     p = Predictor(str(models["sam1"]))
     p.set_image(_image())
-    emb = p._embedding.tensors["image_embeddings"][0]
+    emb = p.embedding[0].tensors["image_embeddings"][0]
     assert emb.shape == (256, 64, 64)
     expected = (np.array([200, 100, 50]) - SAM_MEAN) / SAM_STD
     rows = int(H * 1024 / W + 0.5)  # 683 resized rows; 16-px cells: 42 full, 1 partial, rest padding
@@ -71,7 +71,7 @@ def test_sam1_preprocess_variant_gets_the_resized_unnormalised_image(models):
     p = Predictor(str(models["sam1_pre"]))
     p.set_image(_image())
     assert p.model.preprocess_in_graph
-    np.testing.assert_allclose(p._embedding.tensors["image_embeddings"][0, 0, 0, 0], (200 + 100 + 50) / 3, rtol=1e-4)
+    np.testing.assert_allclose(p.embedding[0].tensors["image_embeddings"][0, 0, 0, 0], (200 + 100 + 50) / 3, rtol=1e-4)
 
 
 def test_sam1_click_is_scaled_and_padded(models):
@@ -123,10 +123,10 @@ def test_sam1_mask_input_feedback(models):
 def test_sam2_stretch_normalisation(models):
     p = Predictor(str(models["sam2"]))
     p.set_image(_image())
-    emb = p._embedding.tensors["image_embed"][0]
+    emb = p.embedding[0].tensors["image_embed"][0]
     expected = (np.array([200, 100, 50]) / 255 - IMAGENET_MEAN) / IMAGENET_STD
     np.testing.assert_allclose(emb[:3], expected[:, None, None] * np.ones((1, 64, 64)), atol=1e-4)  # no padding
-    assert p._embedding.tensors["high_res_feats_0"].shape == (1, 32, 256, 256)
+    assert p.embedding[0].tensors["high_res_feats_0"].shape == (1, 32, 256, 256)
 
 
 def test_sam2_batch_of_prompts_coordinates_padding_and_selection(models):

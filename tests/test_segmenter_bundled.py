@@ -91,7 +91,7 @@ def test_the_cut_decoder_gives_the_masks_of_the_whole_graph():
         pred = p.predict(box=np.array(box, np.float32), multimask_output=multimask)
         coords = p.model.transform.apply_coords(np.array(box, np.float32).reshape(2, 2), image.shape[:2])
         masks, iou, _ = whole.run(None, {
-            "image_embeddings": p._embedding.tensors["image_embeddings"], "point_coords": coords[None],
+            "image_embeddings": p.embedding[0].tensors["image_embeddings"], "point_coords": coords[None],
             "point_labels": np.array([[2, 3]], np.float32), "mask_input": np.zeros((1, 1, 256, 256), np.float32),
             "has_mask_input": np.zeros(1, np.float32), "orig_im_size": np.array(image.shape[:2], np.float32)})
         sel = slice(1, 4) if multimask else slice(0, 1)

@@ -17,7 +17,8 @@ def cmd_pair(args) -> None:
         raise InputError(f"{args.segmenter}: no such segmenter; pass 'bundled' or your ONNX export's folder or file")
     sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
     inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.warp, args.intrinsics,
-                             sampling, proposals=not args.no_proposals, restrict_masks=not args.unrestricted_masks)
+                             sampling, proposals=not args.no_proposals, restrict_masks=not args.unrestricted_masks,
+                             refine_masks=not args.unrefined_masks)
     result = pipeline.main(pipeline.confs["default"], inputs, args.out, progress=not args.quiet, force=args.force,
                            verbose=args.verbose)
     print(pipeline.table(result.summary))
@@ -85,7 +86,11 @@ def add_commands(sub, evaluate, bench) -> None:
                    help="label only the prompted objects (default: also propose the changed objects with VSCDNet)")
     p.add_argument("--unrestricted-masks", action="store_true",
                    help="keep the segmenter's masks as predicted (default: a box prompt's mask is cut to the box "
-                        "+ 5 %%, a click prompt's to the regions holding a positive click)")
+                        "+ 5 %%, a click prompt's to the regions holding a positive click); implies "
+                        "--unrefined-masks")
+    p.add_argument("--unrefined-masks", action="store_true",
+                   help="keep the segmenter's mask boundaries (default: moved to the image's edges by GrabCut "
+                        "within 3 px)")
     p.add_argument("--spawn", action="store_true", help="open the review in the Rerun viewer when done")
     opt.add_force(p)
     p.set_defaults(func=cmd_pair)

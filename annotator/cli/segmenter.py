@@ -25,10 +25,11 @@ def cmd_eval_segmenter(args) -> None:
     if args.overlays:
         opt.check_output(args.overlays, [args.real, args.real_images])
     result = evaluate.evaluate_synthetic(args.model, args.seed, args.pairs, args.preset, progress=not args.quiet,
-                                         distractors=args.distractors)
+                                         distractors=args.distractors, refine=not args.unrefined)
     if args.real:
         result["real"] = evaluate.evaluate_real(args.model, args.real / "objects.json", args.real_images or
-                                                args.real.parent / "obchange", args.overlays, args.distractors)
+                                                args.real.parent / "obchange", args.overlays, args.distractors,
+                                                refine=not args.unrefined)
     if not args.json:
         print(evaluate.table(result, args.preset, args.seed, args.pairs))
     print(json.dumps(result))
@@ -54,5 +55,7 @@ def add_commands(train, evaluate) -> None:
     e.add_argument("--distractors", action="store_true",
                    help="copy each object to the frame's far corner first (a same-coloured distractor away from "
                         "the prompt: measures masks leaking off the prompted object)")
+    e.add_argument("--unrefined", action="store_true",
+                   help="measure without the boundary refinement (annotator.segment.refine) of the post-processing")
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_segmenter)

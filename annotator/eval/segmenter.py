@@ -7,7 +7,8 @@ corrective clicks at the centre of the largest error region, each round fed the 
 low-res mask (SAM's interactive protocol). Optionally the same box protocol on real masks.
 
 The model runs raw; the figures are given after the predictor's post-processing (what users get,
-``annotator.segment.prompt_region``) and, for the box, also raw, with the share of the raw mask
+``annotator.segment.prompt_region.postprocess``: the prompt's region, then the boundary refinement
+unless ``refine`` is off) and, for the box, also raw, with the share of the raw mask
 outside the box (+5 %): the leak the post-processing hides and training must remove. With
 ``distractors``, each object is first copied (its own pixels) to the far corner of the frame — a
 same-coloured thing away from the prompt, the reproduction of the real-desk leak.
@@ -57,17 +58,19 @@ def with_distractor(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def evaluate_object(predictor: Predictor, gt: np.ndarray) -> tuple[dict[str, float], list[float]]:
+def evaluate_object(predictor: Predictor, gt: np.ndarray, refine: bool = True) -> tuple[dict[str, float], list[float]]:
     """For one object of the current image (``predictor`` raw, ``restrict=False``): IoU of the three
     prompt protocols after post-processing, the raw box IoU and the raw box mask's share outside the
-    box; and the seconds each predict call took."""
+    box; and the seconds each prompt took (prediction and post-processing)."""
     seconds = []
+    image = predictor.embedding[1] if refine else None
 
     def predict(points=None, labels=None, box=None, **kw):
         t = time.perf_counter()
         res = predictor.predict(point_coords=points, point_labels=labels, box=box, **kw)
+        masks = [prompt_region.postprocess(m, box, points, labels, image) for m in res.masks]
         seconds.append(time.perf_counter() - t)
-        return res, [prompt_region.restrict(m, box, points, labels) for m in res.masks]
+        return res, masks
 
     box = data.bbox(gt)
     raw, (cut,) = predict(box=box, multimask_output=False)
@@ -98,7 +101,7 @@ def _summary(scores: dict[str, list[float]]) -> dict:
 
 
 def evaluate_synthetic(model: str, seed: int, pairs: int, preset: str, per_recording: int = 4,
-                       progress: bool = True, distractors: bool = False) -> dict:
+                       progress: bool = True, distractors: bool = False, refine: bool = True) -> dict:
     _check_held_out(model, seed, pairs)
     predictor = Predictor(model, restrict=False)
     frames = data.render_frames(seed, pairs, preset, per_recording, progress)
@@ -112,20 +115,21 @@ def evaluate_synthetic(model: str, seed: int, pairs: int, preset: str, per_recor
                 t = time.perf_counter()
                 predictor.set_image(with_distractor(f.rgb, gt) if distractors else f.rgb)
                 embed_s.append(time.perf_counter() - t)
-            res, seconds = evaluate_object(predictor, gt)
+            res, seconds = evaluate_object(predictor, gt, refine)
             prompt_s += seconds
             for name, v in res.items():
                 scores.setdefault(name, []).append(v)
     if not scores:
         raise InputError("no objects to evaluate in the generated frames; use more --pairs")
     return {"model": str(model), "adapter": predictor.model.name, "preset": preset, "seed": seed, "pairs": pairs,
-            "distractors": distractors, "frames": len(frames), "objects": len(scores["box"]), **_summary(scores),
+            "distractors": distractors, "refine": refine, "frames": len(frames), "objects": len(scores["box"]),
+            **_summary(scores),
             "embed_ms": round(1000 * float(np.mean(embed_s)), 1),
             "prompt_ms": round(1000 * float(np.mean(prompt_s)), 1)}
 
 
 def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: Path | None,
-                  distractors: bool = False) -> dict:
+                  distractors: bool = False, refine: bool = True) -> dict:
     """Box prompts on real masks (e.g. ../shared/data/real/obchange_masks); overlays for a look."""
     meta = json.loads(objects_json.read_text())
     predictor = Predictor(model, restrict=False)
@@ -146,8 +150,8 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
         embed_s.append(time.perf_counter() - t)
         t = time.perf_counter()
         raw = predictor.predict(box=box, multimask_output=False).masks[0]
+        pred = prompt_region.postprocess(raw, box, image=rgb if refine else None)
         prompt_s.append(time.perf_counter() - t)
-        pred = prompt_region.restrict(raw, box)
         rows.append({"object": f"{obj['room']}/{obj['scene']}/{obj['frame']}/{obj['object']}",
                      "box_iou": round(iou(pred, gt), 4), "box_raw_iou": round(iou(raw, gt), 4),
                      "outside_box": round(prompt_region.outside_box_share(raw, box), 4)})
@@ -173,9 +177,10 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
 
 
 def table(result: dict, preset: str, seed: int, pairs: int) -> str:
-    distractors = ", each object copied to the far corner (distractor)" if result["distractors"] else ""
+    setting = ", each object copied to the far corner (distractor)" if result["distractors"] else ""
+    setting += "" if result["refine"] else ", boundary refinement off"
     lines = [f"{result['objects']} objects in {result['frames']} frames ({preset}, seeds {seed}..{seed + pairs - 1}"
-             f"{distractors}), model {result['model']} ({result['adapter']} adapter)",
+             f"{setting}), model {result['model']} ({result['adapter']} adapter)",
              f"  box IoU {result['box_iou']:.3f} (raw {result['box_raw_iou']:.3f})   1 click {result['click1_iou']:.3f}"
              f"   3 clicks {result['click3_iou']:.3f}",
              f"  raw box masks outside the box (+5 %): mean {100 * result['outside_box_mean']:.2f} %, worst "

@@ -24,15 +24,18 @@ from annotator.label.tracks import MaskSource, ObjectTrack
 from annotator.matching import match
 from annotator.matching.features import FeatureSet
 from annotator.segment.predictor import Predictor
+from annotator.segment import prompt_region
 from annotator.segment.prompt_region import grow
 
 confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
                      "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
-                     "match": match.confs["mnn-ratio"], "kept_embeddings": 64, "restrict_masks": True}}
+                     "match": match.confs["mnn-ratio"], "kept_embeddings": 64, "restrict_masks": True,
+                     "refine_masks": True}}
 # kept_embeddings: frames the forward sweep embeds and the backward sweep will need again are kept (4 MB each)
 # max_appearance_change: Bhattacharyya distance of the hue-saturation histograms of the object's mask in two
 # neighbouring frames; above it the moved box holds something else (a wide pan, a lost track)
 # restrict_masks: cut each mask to what its prompt allows (annotator.segment.prompt_region); False keeps the raw masks
+# refine_masks: move each (restricted) mask's boundary to the image's edges (annotator.segment.refine)
 
 
 def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
@@ -93,14 +96,24 @@ def _scaled(p: FramePrompt, sx: float, sy: float) -> FramePrompt:
     return FramePrompt(p.frame, box, tuple((x * sx, y * sy) for x, y in p.points), p.labels)
 
 
-def _predict(predictor: Predictor, prompt: FramePrompt) -> tuple[np.ndarray, float]:
+def _prompt_arrays(prompt: FramePrompt) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     box = None if prompt.box is None else np.array(prompt.box, np.float32)
     points = np.array(prompt.points, np.float32).reshape(-1, 2) if prompt.points else None
     labels = np.array(prompt.labels, np.float32) if prompt.points else None
+    return box, points, labels
+
+
+def _predict(predictor: Predictor, prompt: FramePrompt) -> tuple[np.ndarray, float]:
+    box, points, labels = _prompt_arrays(prompt)
     pred = predictor.predict(point_coords=points, point_labels=labels, box=box,
                              multimask_output=predictor.multimask_for(box))
     k = pred.best
     return pred.masks[k], float(pred.scores[k])
+
+
+def _refined(image: np.ndarray, mask: np.ndarray, prompt: FramePrompt) -> np.ndarray:
+    box, points, labels = _prompt_arrays(prompt)
+    return prompt_region.refined(mask, image, box, points, labels)
 
 
 def working_frame(frames: FrameSet, source_frame: int) -> int:
@@ -111,7 +124,10 @@ def working_frame(frames: FrameSet, source_frame: int) -> int:
 
 def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: FeatureSet,
               objects: list[ObjectPrompt], progress: bool = True) -> list[ObjectTrack]:
-    """Tracks of ``objects`` (all prompted in the recording ``frames``)."""
+    """Tracks of ``objects`` (all prompted in the recording ``frames``). ``predictor`` gives unrefined masks:
+    the track is carried by the box of the segmenter's own mask, and with ``refine_masks`` the mask it keeps
+    is refined (``prompt_region.refined``) — a track carried by refined boxes shrinks, each refined box a
+    little tighter than the object's last."""
     sx, sy = frames.size[0] / frames.source_size[0], frames.size[1] / frames.source_size[1]
     prompts = {o.id: {working_frame(frames, p.frame): _scaled(p, sx, sy) for p in o.prompts} for o in objects}
     tracks = {o.id: ObjectTrack(o.id, o.kind, o.recording, source="prompt", prompt_frames=sorted(prompts[o.id]),
@@ -141,6 +157,9 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
                 kept[f] = predictor.embedding
         embedded["frame"] = f
 
+    def finish(f: int, mask: np.ndarray, prompt: FramePrompt) -> np.ndarray:
+        return _refined(image(f), mask, prompt) if conf["refine_masks"] and mask.any() else mask
+
     def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
         """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded)."""
         moved, why = motion.move_box(box, prev, f, frames.size)
@@ -150,7 +169,8 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             track.stops.append(f"frame {frames.source_indices[f]}: {why}")
             return None
         embed(f)
-        mask, score = _predict(predictor, FramePrompt(f, moved))
+        prompt = FramePrompt(f, moved)
+        mask, score = _predict(predictor, prompt)
         before = track.masks[prev].sum()
         why = ("the predicted IoU collapsed" if score < conf["min_iou"] else "the mask vanished" if not mask.any()
                else "the mask jumped in size" if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1)
@@ -162,18 +182,20 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         if why:
             track.stops.append(f"frame {frames.source_indices[f]}: {why} (predicted IoU {score:.2f})")
             return None
-        track.masks[f], track.scores[f] = mask, score
+        track.masks[f], track.scores[f] = finish(f, mask, prompt), score
         return box_of(mask)
 
     n = len(frames)
     bar = tqdm(total=2 * n, desc=f"propagate {frames.name}", unit="frame", disable=not progress, leave=False)
     state: dict[int, tuple] = {}  # object -> its box in the previous frame of the sweep
+    anchors: dict[tuple[int, int], tuple | None] = {}  # (object, prompt frame) -> the box its prompt gave
     for f in range(n):  # forward from each object's first prompt, re-anchored at every prompt
         for oid, track in tracks.items():
             if f in prompts[oid]:
                 embed(f)
-                track.masks[f], track.scores[f] = _predict(predictor, prompts[oid][f])
-                state[oid] = box_of(track.masks[f])
+                mask, track.scores[f] = _predict(predictor, prompts[oid][f])
+                track.masks[f] = finish(f, mask, prompts[oid][f])
+                state[oid] = anchors[(oid, f)] = box_of(mask)
                 if state[oid] is None:
                     track.stops.append(f"frame {frames.source_indices[f]}: the prompt gave an empty mask")
                     del state[oid]
@@ -186,8 +208,8 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
     for f in range(n - 1, -1, -1):  # backward from each object's first prompt
         for oid, track in tracks.items():
             first = min(prompts[oid])
-            if f == first and f in track.masks:
-                state[oid] = box_of(track.masks[f])
+            if f == first and anchors.get((oid, f)) is not None:
+                state[oid] = anchors[(oid, f)]
             elif f < first and oid in state:
                 state[oid] = step(track, state[oid], f + 1, f)
                 if state[oid] is None:
@@ -231,7 +253,7 @@ class PromptSource(MaskSource):
             else:
                 done[o.id] = cached
         if todo:
-            predictor = Predictor(self.segmenter, restrict=self.conf["restrict_masks"])
+            predictor = Predictor(self.segmenter, restrict=self.conf["restrict_masks"], refine=False)
             for rec in sorted({o.recording for o in todo}):
                 group = [o for o in todo if o.recording == rec]
                 for track in propagate(self.conf, predictor, frames[rec], self.features[rec], group, self.progress):

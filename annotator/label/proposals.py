@@ -238,7 +238,9 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
     into one candidate per object: the segmenter is clicked at the region's distance-transform peaks (at most
     ``split_seeds``, ``split_gap`` of the region's size apart), and each distinct mask that lies mostly inside
     the region (≥ ``split_inside`` of its pixels) becomes a candidate; a region with fewer than two stays.
-    ``restrict``: the segmenter's masks cut to what the click allows, as in propagation."""
+    ``restrict``: the segmenter's masks cut to what the click allows, as in propagation; their boundaries are
+    not refined (the split counts objects: on the validation pairs refined click masks split more regions,
+    object recall 0.874 → 0.857, precision 0.751 → 0.725)."""
     from skimage.feature import peak_local_max
 
     from annotator.segment.predictor import Predictor
@@ -258,7 +260,7 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
             out.append(c)
             continue
         if predictor is None:
-            predictor = Predictor(segmenter, restrict=restrict)
+            predictor = Predictor(segmenter, restrict=restrict, refine=False)
         if embedded != (c.recording, w):
             predictor.set_image(np.ascontiguousarray(fs.image(w)))
             embedded = (c.recording, w)

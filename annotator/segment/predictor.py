@@ -1,5 +1,6 @@
 """The predictor: set an image once (its embedding is cached), then predict many prompts; the masks
-it returns are cut to what the prompt allows (``prompt_region``) unless made with ``restrict=False``."""
+it returns are cut to what the prompt allows unless made with ``restrict=False``, and their boundaries
+refined on the image's edges unless made with ``refine=False`` (``prompt_region.postprocess``)."""
 
 from __future__ import annotations
 
@@ -8,32 +9,33 @@ import numpy as np
 from dataclasses import replace
 
 from annotator.segment import prompt_region
-from annotator.segment.onnx_models import OnnxSegmenter, Prediction, Prompt, load_segmenter
+from annotator.segment.onnx_models import Embedding, OnnxSegmenter, Prediction, Prompt, load_segmenter
 
 
 class Predictor:
-    def __init__(self, model: OnnxSegmenter | str = "bundled", restrict: bool = True):
+    def __init__(self, model: OnnxSegmenter | str = "bundled", restrict: bool = True, refine: bool = True):
         self.model = load_segmenter(model) if isinstance(model, str) else model
-        self.restrict = restrict
-        self._embedding = None
+        self.restrict, self.refine = restrict, refine and restrict  # raw masks are raw
+        self._state: tuple[Embedding, np.ndarray] | None = None
 
     def set_image(self, image: np.ndarray) -> None:
         """RGB uint8 (H, W, 3)."""
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 image, got {image.dtype} {image.shape}")
-        self._embedding = self.model.embed(image)
+        self._state = self.model.embed(image), image
 
     @property
-    def embedding(self):
-        """The current image's embedding, to set again later with ``set_embedding`` instead of re-encoding."""
+    def embedding(self) -> tuple[Embedding, np.ndarray]:
+        """The current image's embedding (with the image, which the refinement reads), to set again later
+        with ``set_embedding`` instead of re-encoding."""
         return self._require()
 
-    def set_embedding(self, embedding) -> None:
-        self._embedding = embedding
+    def set_embedding(self, embedding: tuple[Embedding, np.ndarray]) -> None:
+        self._state = embedding
 
     @property
     def image_size(self) -> tuple[int, int]:
-        return self._require().original_size
+        return self._require()[0].original_size
 
     def multimask_for(self, box=None) -> bool:
         """Whether a prompt is best answered by the three multimask outputs: clicks alone, unless the
@@ -49,13 +51,15 @@ class Predictor:
         return self.predict_batch([prompt], multimask_output)[0]
 
     def predict_batch(self, prompts: list[Prompt], multimask_output: bool = True) -> list[Prediction]:
-        predictions = self.model.decode(self._require(), prompts, multimask_output)
+        embedding, image = self._require()
+        predictions = self.model.decode(embedding, prompts, multimask_output)
         if not self.restrict:
             return predictions
-        return [replace(pred, masks=np.stack([prompt_region.restrict(m, p.box, p.points, p.labels)
+        image = image if self.refine else None
+        return [replace(pred, masks=np.stack([prompt_region.postprocess(m, p.box, p.points, p.labels, image)
                                               for m in pred.masks])) for pred, p in zip(predictions, prompts)]
 
-    def _require(self):
-        if self._embedding is None:
+    def _require(self) -> tuple[Embedding, np.ndarray]:
+        if self._state is None:
             raise RuntimeError("call set_image first")
-        return self._embedding
+        return self._state

@@ -1,5 +1,7 @@
 """What of a predicted mask can belong to the prompted object (post-processing of the decoder's
-output, as SAM-based labelling tools do it; ``Predictor(restrict=False)`` turns it off).
+output, as SAM-based labelling tools do it; ``Predictor(restrict=False)`` turns it off), and the
+whole post-processing in one place (``postprocess``: these rules, then the boundary refinement of
+``annotator.segment.refine``).
 
 A promptable segmenter sometimes adds a second region far from the prompt: a same-coloured thing
 elsewhere in the frame (on real desks: a red tag on a bin a third of the frame away from a red
@@ -18,6 +20,8 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from annotator.segment import refine
 
 BOX_MARGIN = 0.05
 
@@ -70,3 +74,16 @@ def restrict(mask: np.ndarray, box=None, points=None, labels=None) -> np.ndarray
         k = int(np.argmin(np.min((xs[:, None] - xy[None, :, 0]) ** 2 + (ys[:, None] - xy[None, :, 1]) ** 2, axis=1)))
         hit = {int(regions[ys[k], xs[k]])}
     return np.isin(regions, sorted(hit))
+
+
+def refined(mask: np.ndarray, image: np.ndarray, box=None, points=None, labels=None) -> np.ndarray:
+    """A restricted ``mask`` with its boundary moved to the edges of ``image`` (``refine.grabcut``), restricted
+    again (the refined boundary may cross the box's margin)."""
+    return restrict(refine.grabcut(image, mask, points, labels), box, points, labels)
+
+
+def postprocess(mask: np.ndarray, box=None, points=None, labels=None, image: np.ndarray | None = None) -> np.ndarray:
+    """What users get of a predicted mask: ``restrict``-ed to the prompt, then, given the ``image``,
+    ``refined``."""
+    mask = restrict(mask, box, points, labels)
+    return mask if image is None else refined(mask, image, box, points, labels)

@@ -41,13 +41,14 @@ class Inputs:
     query_sampling: dict | None = None  # {"stride": N} or {"keyframes": T}: the query frames labelled
     proposals: bool = True  # propose the changed objects (besides the prompted ones)
     restrict_masks: bool = True  # cut the segmenter's masks to what each prompt allows (segment.prompt_region)
+    refine_masks: bool = True  # move the masks' boundaries to the image's edges (segment.refine)
     source: MaskSource | None = None  # instead of prompts and proposals (e.g. the exact ground truth)
 
     def key(self) -> str:
         """Identifies what a run of these inputs produces: the recordings' content, the prompts and the options."""
         parts = {"segmenter": self.segmenter, "warp": self.warp, "intrinsics": self.intrinsics,
                  "query_sampling": self.query_sampling, "proposals": self.proposals,
-                 "restrict_masks": self.restrict_masks,
+                 "restrict_masks": self.restrict_masks, "refine_masks": self.refine_masks,
                  "prompts": hashlib.sha1(Path(self.prompts).read_bytes()).hexdigest() if self.prompts else None}
         for name in ("query", "auxiliary", "reference"):
             path = getattr(self, name)
@@ -101,7 +102,8 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
         model = colmap.reconstruct(colmap.confs[conf["colmap"]], matched, work, intrinsics, verbose=verbose)
         lap("colmap")
     source = inputs.source
-    propagate_conf = dict(propagate.confs[conf["propagate"]], restrict_masks=inputs.restrict_masks)
+    propagate_conf = dict(propagate.confs[conf["propagate"]], restrict_masks=inputs.restrict_masks,
+                          refine_masks=inputs.refine_masks)
     if source is None and inputs.proposals:
         source = proposals.ProposalSource(proposals.confs[conf["proposals"]], propagate_conf,
                                           prompts, inputs.segmenter, given_recordings, matched.features, work,
