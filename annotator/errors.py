@@ -1,4 +1,4 @@
-"""The one exception type for bad input: its message is shown to the user as a single line."""
+"""The project's exception types: bad input (its message is shown to the user as a single line), and SIGTERM."""
 
 import zipfile
 
@@ -13,6 +13,10 @@ def warn(message: str) -> None:
     import sys
 
     print(f"warning: {message}", file=sys.stderr)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the program is, so every temporary is cleaned up as for Ctrl-C."""
 
 
 CACHE_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile)

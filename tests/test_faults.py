@@ -319,6 +319,30 @@ def test_sigterm_discards_partial_output_and_stale_temporaries_are_removed(tmp_p
     assert remove_stale_temporaries(final) == [old] and (final / "a.txt").is_file()
 
 
+def test_a_swallowed_sigterm_still_stops_the_next_result_and_the_command(tmp_path, monkeypatch, capsys):
+    """A signal handler can run inside a ``__del__``, where Python prints the exception it raises and goes on:
+    the SIGTERM must still keep every later result from being committed, and end the command as terminated."""
+    import threading
+
+    from annotator.errors import Terminated
+    from annotator.io import atomic
+
+    monkeypatch.setattr(atomic, "_terminated", threading.Event())
+    try:
+        atomic.terminate()
+    except Terminated:
+        pass  # swallowed, as an exception raised inside __del__ is
+    with pytest.raises(Terminated):
+        with atomic_dir(tmp_path / "out", "test") as tmp:
+            (tmp / "a.txt").write_text("a")
+    with pytest.raises(Terminated):
+        with atomic.atomic_file(tmp_path / "f.json") as tmp:
+            tmp.write_text("{}")
+    assert list(tmp_path.iterdir()) == []
+    assert cli(["-q", "synth", "--out", str(tmp_path / "s"), "--frames", "8-8", "--size", "64x48"]) == 143
+    assert "interrupted" in capsys.readouterr().err and list((tmp_path / "s").iterdir()) == []
+
+
 # 9. small ones ---------------------------------------------------------------------------------
 
 def test_output_folders_respect_the_umask(tmp_path):

@@ -15,7 +15,8 @@ import signal
 import sys
 
 from annotator.cli import batch, data, label, matching, model, segmenter
-from annotator.errors import InputError
+from annotator.errors import InputError, Terminated
+from annotator.io import atomic
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,14 +39,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class Terminated(BaseException):
-    """SIGTERM, raised where the program is, so every temporary is cleaned up as for Ctrl-C."""
-
-
-def _terminate(signum, frame):
-    raise Terminated()
-
-
 def _os_error(e: OSError) -> str:
     path = e.filename or "output"
     if e.errno == errno.ENOSPC:
@@ -59,9 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not args.verbose:
         os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's log lines, before pycolmap is imported
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: atomic.terminate())
     try:
         status = args.func(args)  # a handler returns 1 where some of its work failed (a batch)
+        if atomic.terminated():  # the Terminated raised was swallowed (see atomic.terminate)
+            raise Terminated()
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

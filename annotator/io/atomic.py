@@ -16,12 +16,13 @@ import json
 import os
 import re
 import shutil
+import threading
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from annotator.errors import CACHE_ERRORS, InputError
+from annotator.errors import CACHE_ERRORS, InputError, Terminated
 
 MANIFEST = ".annotate-manifest.json"
 _TOOL = "vscd-annotator"
@@ -97,6 +98,26 @@ def _tmp_name(path: Path, tag: str = "tmp") -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{tag}{path.suffix if tag == 'tmp' else ''}")
 
 
+_terminated = threading.Event()
+
+
+def terminate() -> None:
+    """Record a SIGTERM and raise ``Terminated`` where the program is. Should that exception be swallowed (a
+    signal handler also runs inside ``__del__`` methods, whose exceptions Python only prints), the record
+    still stops the next result from being committed, and the CLI exits as terminated."""
+    _terminated.set()
+    raise Terminated()
+
+
+def terminated() -> bool:
+    return _terminated.is_set()
+
+
+def _commit_allowed() -> None:
+    if _terminated.is_set():
+        raise Terminated()
+
+
 @contextlib.contextmanager
 def atomic_dir(final: Path, kind: str, force: bool = False):
     """Yield a temporary sibling folder; on success it replaces ``final`` and carries a manifest
@@ -111,6 +132,7 @@ def atomic_dir(final: Path, kind: str, force: bool = False):
     try:
         yield tmp
         write_manifest(tmp, kind)
+        _commit_allowed()
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -132,6 +154,7 @@ def atomic_file(path: Path):
     tmp = _tmp_name(path)
     try:
         yield tmp
+        _commit_allowed()
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
