@@ -23,8 +23,8 @@ from annotator.label.prompts import FramePrompt, ObjectPrompt, Prompts
 from annotator.label.tracks import MaskSource, ObjectTrack
 from annotator.matching import match
 from annotator.matching.features import FeatureSet
-from annotator.segment.predictor import Predictor
 from annotator.segment import prompt_region
+from annotator.segment.predictor import Predictor
 from annotator.segment.prompt_region import grow
 
 confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,

@@ -240,7 +240,8 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
     the region (≥ ``split_inside`` of its pixels) becomes a candidate; a region with fewer than two stays.
     ``restrict``: the segmenter's masks cut to what the click allows, as in propagation; their boundaries are
     not refined (the split counts objects: on the validation pairs refined click masks split more regions,
-    object recall 0.874 → 0.857, precision 0.751 → 0.725)."""
+    object recall 0.874 → 0.857, precision 0.751 → 0.725, measured before tracks were carried by the
+    segmenter's own masks)."""
     from skimage.feature import peak_local_max
 
     from annotator.segment.predictor import Predictor
