@@ -58,12 +58,13 @@ def with_distractor(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def evaluate_object(predictor: Predictor, gt: np.ndarray, refine: bool = True) -> tuple[dict[str, float], list[float]]:
+def evaluate_object(predictor: Predictor, gt: np.ndarray, image: np.ndarray | None) -> tuple[dict[str, float],
+                                                                                       list[float]]:
     """For one object of the current image (``predictor`` raw, ``restrict=False``): IoU of the three
-    prompt protocols after post-processing, the raw box IoU and the raw box mask's share outside the
-    box; and the seconds each prompt took (prediction and post-processing)."""
+    prompt protocols after post-processing (refined on ``image``, the current image, unless None), the raw
+    box IoU and the raw box mask's share outside the box; and the seconds each prompt took (prediction and
+    post-processing)."""
     seconds = []
-    image = predictor.embedding[1] if refine else None
 
     def predict(points=None, labels=None, box=None, **kw):
         t = time.perf_counter()
@@ -113,9 +114,10 @@ def evaluate_synthetic(model: str, seed: int, pairs: int, preset: str, per_recor
             gt = f.instance == obj
             if k == 0 or distractors:
                 t = time.perf_counter()
-                predictor.set_image(with_distractor(f.rgb, gt) if distractors else f.rgb)
+                image = with_distractor(f.rgb, gt) if distractors else f.rgb
+                predictor.set_image(image)
                 embed_s.append(time.perf_counter() - t)
-            res, seconds = evaluate_object(predictor, gt, refine)
+            res, seconds = evaluate_object(predictor, gt, image if refine else None)
             prompt_s += seconds
             for name, v in res.items():
                 scores.setdefault(name, []).append(v)

@@ -158,7 +158,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         embedded["frame"] = f
 
     def finish(f: int, mask: np.ndarray, prompt: FramePrompt) -> np.ndarray:
-        return _refined(image(f), mask, prompt) if conf["refine_masks"] and mask.any() else mask
+        return _refined(image(f), mask, prompt) if conf["refine_masks"] else mask
 
     def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
         """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded)."""

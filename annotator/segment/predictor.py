@@ -16,21 +16,21 @@ class Predictor:
     def __init__(self, model: OnnxSegmenter | str = "bundled", restrict: bool = True, refine: bool = True):
         self.model = load_segmenter(model) if isinstance(model, str) else model
         self.restrict, self.refine = restrict, refine and restrict  # raw masks are raw
-        self._state: tuple[Embedding, np.ndarray] | None = None
+        self._state: tuple[Embedding, np.ndarray | None] | None = None
 
     def set_image(self, image: np.ndarray) -> None:
         """RGB uint8 (H, W, 3)."""
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 image, got {image.dtype} {image.shape}")
-        self._state = self.model.embed(image), image
+        self._state = self.model.embed(image), image if self.refine else None  # only the refinement reads it
 
     @property
-    def embedding(self) -> tuple[Embedding, np.ndarray]:
-        """The current image's embedding (with the image, which the refinement reads), to set again later
+    def embedding(self) -> tuple[Embedding, np.ndarray | None]:
+        """The current image's embedding (with the image where the refinement reads it), to set again later
         with ``set_embedding`` instead of re-encoding."""
         return self._require()
 
-    def set_embedding(self, embedding: tuple[Embedding, np.ndarray]) -> None:
+    def set_embedding(self, embedding: tuple[Embedding, np.ndarray | None]) -> None:
         self._state = embedding
 
     @property
@@ -55,11 +55,10 @@ class Predictor:
         predictions = self.model.decode(embedding, prompts, multimask_output)
         if not self.restrict:
             return predictions
-        image = image if self.refine else None
         return [replace(pred, masks=np.stack([prompt_region.postprocess(m, p.box, p.points, p.labels, image)
                                               for m in pred.masks])) for pred, p in zip(predictions, prompts)]
 
-    def _require(self) -> tuple[Embedding, np.ndarray]:
+    def _require(self) -> tuple[Embedding, np.ndarray | None]:
         if self._state is None:
             raise RuntimeError("call set_image first")
         return self._state
