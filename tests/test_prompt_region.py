@@ -260,3 +260,19 @@ def test_a_track_is_carried_by_the_segmenters_own_mask_and_keeps_the_refined_one
     unrefined = dict(conf, refine_masks=False)
     (track,) = propagate.propagate(unrefined, Predictor(_Sloppy(), refine=False), scene, scene, [obj], progress=False)
     assert all(iou(track.masks[f], truth) < 0.9 for f in track.masks)
+
+
+def test_unrestricted_masks_are_not_refined_in_propagation():
+    """``--unrestricted-masks`` keeps the segmenter's raw masks: the refinement (which restricts again) stays
+    off, whatever ``refine_masks`` says."""
+    from annotator.label import propagate
+    from annotator.label.prompts import FramePrompt, ObjectPrompt
+
+    scene = _StillCamera()
+    obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(0, (36, 26, 104, 74)),))
+    conf = dict(propagate.confs["default"], min_matches=4, restrict_masks=False, refine_masks=True)
+    predictor = Predictor(_Sloppy(), restrict=False)
+    (track,) = propagate.propagate(conf, predictor, scene, scene, [obj], progress=False)
+    predictor.set_image(scene.image(0))
+    raw = predictor.predict(box=np.array([36, 26, 104, 74], np.float32), multimask_output=False).masks[0]
+    assert np.array_equal(track.masks[0], raw)

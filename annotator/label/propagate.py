@@ -158,7 +158,8 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         embedded["frame"] = f
 
     def finish(f: int, mask: np.ndarray, prompt: FramePrompt) -> np.ndarray:
-        return _refined(image(f), mask, prompt) if conf["refine_masks"] else mask
+        refine = conf["refine_masks"] and conf["restrict_masks"]  # raw masks are raw, as in the predictor
+        return _refined(image(f), mask, prompt) if refine else mask
 
     def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
         """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded)."""
