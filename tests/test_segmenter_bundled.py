@@ -98,3 +98,115 @@ def test_the_cut_decoder_gives_the_masks_of_the_whole_graph():
         assert np.allclose(pred.scores, iou[0, sel], atol=1e-6)
         agree = (pred.masks == (masks[0, sel] > 0)).mean()
         assert agree > 0.999, agree
+
+
+def _smoke_model(seed: int = 0):
+    """A smoke-sized segmenter with random weights and BatchNorm statistics (so that folding them matters)."""
+    import torch
+
+    from annotator.segment.modeling.segmenter import Architecture, PromptableSegmenter
+
+    torch.manual_seed(seed)
+    model = PromptableSegmenter(Architecture(**train.confs["smoke"]["arch"]))
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.normal_(0, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.normal_(0, 0.2)
+    return model.eval()
+
+
+def _outputs(model, image, prompt):
+    import torch
+
+    with torch.no_grad():
+        emb = model.image_encoder(image)
+        return (emb, *model.decode(emb, *prompt))
+
+
+def test_an_exported_model_imports_back_into_the_same_function(tmp_path):
+    """``import_onnx`` inverts ``export`` although the exporter folds every BatchNorm into its convolution:
+    embedding, low-res logits and predicted IoU of the imported model are the original's."""
+    import torch
+
+    from annotator.segment.export import export, import_onnx
+    from annotator.segment.modeling.segmenter import Architecture
+
+    model = _smoke_model()
+    export(model, tmp_path)
+    back = import_onnx(tmp_path, Architecture(**train.confs["smoke"]["arch"]))
+    image = torch.randn(2, 3, 128, 128)
+    prompt = (torch.tensor([[[30.0, 20.0], [90.0, 100.0]]] * 2), torch.tensor([[2.0, 3.0], [1.0, -1.0]]),
+              torch.randn(2, 1, 32, 32), torch.tensor([0.0, 1.0]))
+    for a, b in zip(_outputs(model, image, prompt), _outputs(back, image, prompt)):
+        assert torch.allclose(a, b, atol=1e-4), float((a - b).abs().max())
+    other = _outputs(_smoke_model(seed=1), image, prompt)  # the comparison can tell two models apart
+    assert not torch.allclose(other[1], _outputs(back, image, prompt)[1], atol=1e-2)
+
+
+def test_the_outside_loss_is_the_mask_share_beyond_the_box_and_its_margin():
+    import torch
+
+    logits = torch.full((3, 4, 40, 40), -20.0)
+    logits[:, 0, 10:20, 10:20] = 20.0  # 100 cells inside the box
+    logits[1, 0, 30:35, 30:35] = 20.0  # 25 far outside it
+    points = torch.tensor([[[20.0, 20.0], [40.0, 40.0]]] * 3)  # crop pixels, two per cell: cells 10..19
+    boxed = torch.tensor([[2.0, 3.0]] * 2 + [[1.0, -1.0]])  # the third prompt is a click: not counted
+    share = train._outside_share(logits, points, boxed, stride=2.0)
+    assert abs(share.item() - (0.0 + 25 / 126) / 2) < 1e-3
+    assert train._outside_share(logits, points, torch.tensor([[1.0, -1.0]] * 3), stride=2.0).item() == 0.0
+
+
+def test_fine_tuning_trains_the_decoder_and_keeps_the_encoder_bit_for_bit(tmp_path):
+    from annotator.segment.export import import_onnx
+    from annotator.segment.modeling.segmenter import Architecture
+
+    base, tuned = tmp_path / "base", tmp_path / "tuned"
+    train.main(train.confs["smoke"], base, tmp_path / "cache", progress=False)
+    assert cli(["-q", "train", "segmenter", "--conf", "smoke-tight", "--init", str(base), "--out", str(tuned),
+                "--cache", str(tmp_path / "cache")]) == 0
+    info = json.loads((tuned / "model.json").read_text())
+    assert (tuned / "encoder.onnx").read_bytes() == (base / "encoder.onnx").read_bytes()
+    assert (tuned / "decoder.onnx").read_bytes() != (base / "decoder.onnx").read_bytes()
+    assert info["init"]["conf"] == train.confs["smoke"] and "val_outside" in info["history"][0]
+    arch = Architecture(**train.confs["smoke"]["arch"])
+    a, b = import_onnx(base, arch).state_dict(), import_onnx(tuned, arch).state_dict()
+    assert all((a[k] == b[k]).all() for k in a if k.startswith("image_encoder."))
+    assert any(not (a[k] == b[k]).all() for k in a if k.startswith("mask_decoder."))
+    assert Predictor(str(tuned)).model.clicks_single_mask  # still a model trained here
+
+
+def test_a_fine_tuning_conf_needs_its_starting_model_and_only_it_takes_one(tmp_path, capsys):
+    code = cli(["-q", "train", "segmenter", "--conf", "bundled-tight", "--out", str(tmp_path / "a")])
+    assert code == 2 and "--init" in capsys.readouterr().err
+    code = cli(["-q", "train", "segmenter", "--init", str(BUNDLED_DIR), "--out", str(tmp_path / "b")])
+    assert code == 2 and "from scratch" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    code = cli(["-q", "train", "segmenter", "--conf", "bundled-tight", "--init", str(tmp_path / "empty"),
+                "--out", str(tmp_path / "c")])
+    assert code == 2 and "encoder.onnx" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in "abc")
+
+
+def test_the_shipped_model_imports_back_into_what_its_graphs_compute():
+    """The graphs onnxruntime runs and the imported torch model agree (embedding, logits, IoU): a fine-tune
+    starts from exactly the shipped model."""
+    import onnxruntime as ort
+    import torch
+
+    from annotator.segment.export import SamDecoderContract, SamEncoderContract, import_onnx
+
+    model = import_onnx(BUNDLED_DIR)
+    images = np.random.default_rng(0).normal(size=(1, 3, 1024, 1024)).astype(np.float32)
+    (emb,) = ort.InferenceSession(str(BUNDLED_DIR / "encoder.onnx")).run(["image_embeddings"], {"images": images})
+    feeds = {"image_embeddings": emb, "point_coords": np.array([[[300, 200], [700, 600]]], np.float32),
+             "point_labels": np.array([[2, 3]], np.float32), "mask_input": np.zeros((1, 1, 256, 256), np.float32),
+             "has_mask_input": np.zeros(1, np.float32), "orig_im_size": np.array([480, 640], np.float32)}
+    _, iou, low = ort.InferenceSession(str(BUNDLED_DIR / "decoder.onnx")).run(None, feeds)
+    with torch.no_grad():
+        mine = SamEncoderContract(model)(torch.from_numpy(images))[0].numpy()
+        _, my_iou, my_low = SamDecoderContract(model)(*(torch.from_numpy(v) for v in feeds.values()))
+    assert np.abs(mine - emb).max() < 1e-3 and np.abs(my_low.numpy() - low).max() < 1e-3
+    assert np.abs(my_iou.numpy() - iou).max() < 1e-4

@@ -6,14 +6,24 @@ import json
 from pathlib import Path
 
 from annotator.cli import options as opt
+from annotator.errors import InputError
 
 
 def cmd_train_segmenter(args) -> None:
     from annotator.io.atomic import write_manifest
     from annotator.segment import train
 
-    opt.check_output(args.out, kind="train segmenter", force=args.force)
-    info = train.main(train.confs[args.conf], args.out, args.cache, progress=not args.quiet)
+    conf = train.confs[args.conf]
+    if conf.get("fine_tune") and args.init is None:
+        raise InputError(f"--conf {args.conf} fine-tunes a model: give it with --init DIR (a folder made by "
+                         "'annotate train segmenter', e.g. with the default conf)")
+    if args.init is not None and not conf.get("fine_tune"):
+        raise InputError(f"--init: --conf {args.conf} trains from scratch; use a conf that fine-tunes "
+                         f"({', '.join(sorted(k for k, c in train.confs.items() if c.get('fine_tune')))})")
+    opt.check_output(args.out, [args.init], kind="train segmenter", force=args.force)
+    if args.init is not None:
+        train.check_init(args.init, conf)
+    info = train.main(conf, args.out, args.cache, progress=not args.quiet, init=args.init)
     write_manifest(args.out, "train segmenter")
     print(f"trained in {info['train_seconds']:.0f} s (+{info['render_seconds']:.0f} s rendering); best validation "
           f"IoU {info['best_val_iou_mask0']:.3f}; wrote {args.out}/encoder.onnx, decoder.onnx, model.json")
@@ -41,6 +51,7 @@ def add_commands(train, evaluate) -> None:
     t = train.add_parser("segmenter", help="train the bundled promptable segmenter on generated frames")
     t.add_argument("--out", type=Path, required=True, help="folder for encoder.onnx, decoder.onnx, model.json")
     t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
+    t.add_argument("--init", type=Path, help="the model a fine-tuning conf starts from (a folder this command wrote)")
     opt.add_cache(t, "segmenter", "rendered training frames")
     opt.add_force(t)
     t.set_defaults(func=cmd_train_segmenter)

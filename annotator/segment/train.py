@@ -10,10 +10,18 @@ SAM's interactive protocol: the last prompt of every crop is made in the loop fr
 own predictions — one click (best of the multimask outputs), then one or two corrective clicks
 drawn on its current error, each round fed its previous low-res logits — and only the last round
 is trained, so that an added click learns to fix what the model itself got wrong.
+
+A conf with ``fine_tune: "decoder"`` starts from a model already made (``--init``, read back from its
+ONNX graphs by ``export.import_onnx``) and trains its mask decoder only, in eval mode (the imported
+BatchNorms are folded; their statistics must not move); the encoder — also VSCDNet's frozen
+backbone — is copied unchanged. ``outside_weight`` adds the share of each box prompt's mask outside
+its box (+ the post-processing's margin) to the loss: what the model leaks far from a box.
 """
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from pathlib import Path
 
@@ -21,9 +29,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from annotator.errors import InputError
 from annotator.io.atomic import atomic_file, write_json
 from annotator.segment import data
-from annotator.segment.export import export
+from annotator.segment.export import export, import_onnx
+from annotator.segment.prompt_region import BOX_MARGIN
 from annotator.segment.modeling.segmenter import Architecture, PromptableSegmenter
 from annotator.training import bce_dice, fit, seed_everything
 
@@ -33,8 +43,18 @@ BUNDLED = {"train_pairs": 60, "hard_pairs": 12, "val_pairs": 6, "frames_per_reco
 # issue 16's capacity: 3.6x the parameters, the embedding 49 ms at 640x480 on 2 cores
 LARGE = {"encoder_widths": [16, 48, 128], "encoder_blocks": 4, "decoder_width": 64, "decoder_fine": 16}
 
+WHOLE = 1024  # a crop of the SAM-resized frame's full size: the whole frame, where a mask's far regions can lie
+# issue 16's leak: the base (``--init``) fine-tuned, decoder only, with the masks' share outside their box in the
+# loss, on whole frames only or on crops with every 2nd batch whole frames
+TIGHT = dict(BUNDLED, fine_tune="decoder", crop=WHOLE, batch=4, iters=600, lr=3e-4, val_every=200, seed=7,
+             outside_weight=3.0)
+TIGHT_MIXED = dict(BUNDLED, fine_tune="decoder", iters=900, lr=3e-4, val_every=300, seed=7, outside_weight=3.0,
+                   whole_every=2, whole_batch=4)
+
 confs = {  # the trials' figures are in the model card
     "bundled": BUNDLED,
+    "bundled-tight": TIGHT,
+    "bundled-tight-mixed": TIGHT_MIXED,
     "bundled-v2": dict(BUNDLED, distractors=0.35, interactive=True),
     "bundled-v3": dict(BUNDLED, distractors=0.35, interactive=True, arch=LARGE),
     "bundled-large": dict(BUNDLED, arch=LARGE),
@@ -43,6 +63,7 @@ confs = {  # the trials' figures are in the model card
               "val_every": 2, "seed": 0, "threads": 2, "distractors": 0.5, "interactive": True,
               "arch": {"encoder_widths": [8, 16, 32], "encoder_blocks": 2, "decoder_width": 16, "decoder_fine": 8}},
 }
+confs["smoke-tight"] = dict(confs["smoke"], fine_tune="decoder", outside_weight=3.0, interactive=False)
 
 
 def _frames(cache: Path, name: str, seed: int, pairs: int, preset: str, per_rec: int, progress: bool):
@@ -130,6 +151,25 @@ def _points(clicks: list[list[np.ndarray]], labels: list[list[int]]) -> tuple[to
     return pts, labs
 
 
+def _outside_share(logits: torch.Tensor, points: torch.Tensor, labels: torch.Tensor, stride: float) -> torch.Tensor:
+    """The mean, over the prompts with a box, of the single-mask output's probability mass outside the box grown
+    by ``BOX_MARGIN`` per side (``prompt_region.outside_box_share``, made differentiable); ``logits`` (B, 4, h, w)
+    on the crop at ``stride`` crop pixels per cell, ``points`` (B, N, 2) in crop pixels."""
+    first, second = (labels == 2).float(), (labels == 3).float()  # a box's two corners
+    has_box = first.amax(1) > 0
+    if not has_box.any():
+        return logits.new_zeros(())
+    (x0, y0), (x1, y1) = ((points * c[..., None]).sum(1).T for c in (first, second))
+    dx, dy = BOX_MARGIN * (x1 - x0), BOX_MARGIN * (y1 - y0)
+    ys, xs = ((torch.arange(n, dtype=torch.float32) + 0.5) * stride for n in logits.shape[-2:])
+    in_x = (xs >= (x0 - dx)[:, None]) & (xs <= (x1 + dx)[:, None])
+    in_y = (ys >= (y0 - dy)[:, None]) & (ys <= (y1 + dy)[:, None])
+    outside = 1.0 - (in_y[:, :, None] & in_x[:, None, :]).float()
+    prob = torch.sigmoid(logits[:, 0])
+    share = (prob * outside).sum((1, 2)) / (prob.sum((1, 2)) + 1.0)
+    return share[has_box].mean()
+
+
 def _losses(logits, iou_pred, gt):
     target = gt[:, None].expand_as(logits)
     per_mask = bce_dice(logits, target, (2, 3))  # (B, 4)
@@ -142,7 +182,30 @@ def _losses(logits, iou_pred, gt):
     return loss.mean() + F.mse_loss(iou_pred, actual), actual
 
 
-def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
+def check_init(folder: Path, conf: dict) -> None:
+    """Before any work: ``folder`` holds a model made by this module, with ``conf``'s architecture."""
+    missing = [n for n in ("encoder.onnx", "decoder.onnx", "model.json") if not (folder / n).is_file()]
+    if missing:
+        raise InputError(f"{folder}: not a model made by 'annotate train segmenter' (no {', '.join(missing)})")
+    try:
+        made = json.loads((folder / "model.json").read_text())["conf"]
+        arch = made.get("arch", {})
+    except (ValueError, KeyError, TypeError, AttributeError):
+        raise InputError(f"{folder / 'model.json'}: unreadable or without its training conf; give a folder "
+                         "'annotate train segmenter' wrote") from None
+    if arch != conf.get("arch", {}):
+        raise InputError(f"{folder}: its architecture {arch or 'default'} is not the conf's "
+                         f"{conf.get('arch') or 'default'}")
+
+
+def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
+    """Train with ``conf`` (a conf that fine-tunes starts from the model in ``init``) and write the model to
+    ``out_dir``; returns what model.json records."""
+    fine_tune = conf.get("fine_tune")
+    if fine_tune not in (None, "decoder"):
+        raise ValueError(f"unknown fine_tune {fine_tune!r}: only 'decoder'")
+    if (init is None) != (fine_tune is None):
+        raise ValueError("a conf with fine_tune needs the model to start from (init), and only such a conf takes one")
     seed_everything(conf["seed"], conf["threads"])
     t0 = time.perf_counter()
     per = conf["frames_per_recording"]
@@ -152,31 +215,46 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
     render_s = time.perf_counter() - t0
     sampler = data.CropSampler(train, conf["crop"], conf["prompts"], seed=conf["seed"],
                                distractors=conf["distractors"])
+    whole = data.CropSampler(train, WHOLE, conf["prompts"], seed=conf["seed"] + 2, distractors=conf["distractors"])
     rng = np.random.default_rng(conf["seed"] + 1)
     val_batches = [_batch(data.CropSampler(val, conf["crop"], conf["prompts"], seed=123), conf["batch"])
                    for _ in range(6)]
-    model = PromptableSegmenter(Architecture(**conf.get("arch", {})))
+    arch = Architecture(**conf.get("arch", {}))
+    model = PromptableSegmenter(arch) if init is None else import_onnx(init, arch)
+    trained = model if init is None else model.mask_decoder
+    model.requires_grad_(False)
+    trained.requires_grad_(True)
     last = {}
 
+    def losses(batch):
+        logits, iou, gt = _forward(model, batch, conf["prompts"])
+        loss, actual = _losses(logits, iou, gt)
+        outside = _outside_share(logits, batch[1], batch[2], batch[0].shape[-1] / logits.shape[-1])
+        return loss + conf.get("outside_weight", 0.0) * outside, actual, outside
+
+    steps = iter(range(1, conf["iters"] + 1))
+
     def step():
-        model.train()
-        batch = _batch(sampler, conf["batch"])
+        model.train(init is None)  # an imported model's BatchNorms are folded: eval mode throughout
+        every = conf.get("whole_every")
+        batch = _batch(whole, conf["whole_batch"]) if every and next(steps) % every == 0 else \
+            _batch(sampler, conf["batch"])
         if conf["interactive"]:
             model.eval()  # the earlier rounds as at inference (BatchNorm's running statistics)
             batch = _interactive(model, batch, conf["prompts"], rng)
-            model.train()
-        logits, iou, gt = _forward(model, batch, conf["prompts"])
-        last["loss"], _ = _losses(logits, iou, gt)
-        return last["loss"], {"loss": f"{last['loss'].item():.3f}"}
+            model.train(init is None)
+        last["loss"], _, outside = losses(batch)
+        return last["loss"], {"loss": f"{last['loss'].item():.3f}", "outside": f"{outside.item():.3f}"}
 
     def validate(it: int):
         model.eval()
         with torch.no_grad():
-            ious = [_losses(*_forward(model, b, conf["prompts"]))[1][:, 0].mean().item() for b in val_batches]
-        val_iou = float(np.mean(ious))
-        return val_iou, {"iter": it, "train_loss": round(last["loss"].item(), 4), "val_iou_mask0": round(val_iou, 4)}
+            figures = [losses(b) for b in val_batches]
+        val_iou = float(np.mean([actual[:, 0].mean().item() for _, actual, _ in figures]))
+        return val_iou, {"iter": it, "train_loss": round(last["loss"].item(), 4), "val_iou_mask0": round(val_iou, 4),
+                         "val_outside": round(float(np.mean([o.item() for _, _, o in figures])), 4)}
 
-    result = fit(model.parameters(), conf, step, validate,
+    result = fit(trained.parameters(), conf, step, validate,
                  lambda: {k: v.clone() for k, v in model.state_dict().items()}, "train segmenter", progress)
     best, history = result.best, result.history
     model.load_state_dict(result.best_state)
@@ -190,5 +268,8 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True) -> dict:
             "train_seconds": round(time.perf_counter() - t0 - render_s, 1), "best_val_iou_mask0": round(best, 4),
             "history": history, "parameters": sum(p.numel() for p in model.parameters()),
             "torch": torch.__version__}
+    if init is not None:  # the encoder stays the one it started from, bit for bit (VSCDNet's backbone)
+        shutil.copyfile(init / "encoder.onnx", out_dir / "encoder.onnx")
+        info["init"] = json.loads((init / "model.json").read_text())
     write_json(out_dir / "model.json", info)
     return info
