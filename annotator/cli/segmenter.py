@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 from annotator.cli import options as opt
-from annotator.errors import InputError
 
 
 def cmd_train_segmenter(args) -> None:
@@ -14,15 +13,8 @@ def cmd_train_segmenter(args) -> None:
     from annotator.segment import train
 
     conf = train.confs[args.conf]
-    if conf.get("fine_tune") and args.init is None:
-        raise InputError(f"--conf {args.conf} fine-tunes a model: give it with --init DIR (a folder made by "
-                         "'annotate train segmenter', e.g. with the default conf)")
-    if args.init is not None and not conf.get("fine_tune"):
-        raise InputError(f"--init: --conf {args.conf} trains from scratch; use a conf that fine-tunes "
-                         f"({', '.join(sorted(k for k, c in train.confs.items() if c.get('fine_tune')))})")
+    train.check_init(conf, args.init)
     opt.check_output(args.out, [args.init], kind="train segmenter", force=args.force)
-    if args.init is not None:
-        train.check_init(args.init, conf)
     info = train.main(conf, args.out, args.cache, progress=not args.quiet, init=args.init)
     write_manifest(args.out, "train segmenter")
     print(f"trained in {info['train_seconds']:.0f} s (+{info['render_seconds']:.0f} s rendering); best validation "

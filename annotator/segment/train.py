@@ -20,6 +20,7 @@ its box (+ the post-processing's margin) to the loss: what the model leaks far f
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 import time
@@ -182,30 +183,36 @@ def _losses(logits, iou_pred, gt):
     return loss.mean() + F.mse_loss(iou_pred, actual), actual
 
 
-def check_init(folder: Path, conf: dict) -> None:
-    """Before any work: ``folder`` holds a model made by this module, with ``conf``'s architecture."""
-    missing = [n for n in ("encoder.onnx", "decoder.onnx", "model.json") if not (folder / n).is_file()]
+def check_init(conf: dict, init: Path | None) -> None:
+    """Before any work: a conf that fine-tunes has the model it starts from (``init``), only such a conf takes one,
+    and ``init`` holds a model made by this module with ``conf``'s architecture."""
+    if conf.get("fine_tune") not in (None, "decoder"):
+        raise ValueError(f"unknown fine_tune {conf['fine_tune']!r}: only 'decoder'")
+    if init is None:
+        if conf.get("fine_tune"):
+            raise InputError("this --conf fine-tunes a model: give it with --init DIR (a folder made by "
+                             "'annotate train segmenter', e.g. with the default conf)")
+        return
+    if not conf.get("fine_tune"):
+        raise InputError(f"--init: this --conf trains from scratch; use a conf that fine-tunes "
+                         f"({', '.join(sorted(k for k, c in confs.items() if c.get('fine_tune')))})")
+    missing = [n for n in ("encoder.onnx", "decoder.onnx", "model.json") if not (init / n).is_file()]
     if missing:
-        raise InputError(f"{folder}: not a model made by 'annotate train segmenter' (no {', '.join(missing)})")
+        raise InputError(f"{init}: not a model made by 'annotate train segmenter' (no {', '.join(missing)})")
     try:
-        made = json.loads((folder / "model.json").read_text())["conf"]
-        arch = made.get("arch", {})
+        arch = json.loads((init / "model.json").read_text())["conf"].get("arch", {})
     except (ValueError, KeyError, TypeError, AttributeError):
-        raise InputError(f"{folder / 'model.json'}: unreadable or without its training conf; give a folder "
+        raise InputError(f"{init / 'model.json'}: unreadable or without its training conf; give a folder "
                          "'annotate train segmenter' wrote") from None
     if arch != conf.get("arch", {}):
-        raise InputError(f"{folder}: its architecture {arch or 'default'} is not the conf's "
+        raise InputError(f"{init}: its architecture {arch or 'default'} is not the conf's "
                          f"{conf.get('arch') or 'default'}")
 
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
     """Train with ``conf`` (a conf that fine-tunes starts from the model in ``init``) and write the model to
     ``out_dir``; returns what model.json records."""
-    fine_tune = conf.get("fine_tune")
-    if fine_tune not in (None, "decoder"):
-        raise ValueError(f"unknown fine_tune {fine_tune!r}: only 'decoder'")
-    if (init is None) != (fine_tune is None):
-        raise ValueError("a conf with fine_tune needs the model to start from (init), and only such a conf takes one")
+    check_init(conf, init)
     seed_everything(conf["seed"], conf["threads"])
     t0 = time.perf_counter()
     per = conf["frames_per_recording"]
@@ -215,7 +222,9 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     render_s = time.perf_counter() - t0
     sampler = data.CropSampler(train, conf["crop"], conf["prompts"], seed=conf["seed"],
                                distractors=conf["distractors"])
-    whole = data.CropSampler(train, WHOLE, conf["prompts"], seed=conf["seed"] + 2, distractors=conf["distractors"])
+    every = conf.get("whole_every")  # every so many steps a batch of whole frames instead of crops
+    whole = every and data.CropSampler(train, WHOLE, conf["prompts"], seed=conf["seed"] + 2,
+                                       distractors=conf["distractors"])
     rng = np.random.default_rng(conf["seed"] + 1)
     val_batches = [_batch(data.CropSampler(val, conf["crop"], conf["prompts"], seed=123), conf["batch"])
                    for _ in range(6)]
@@ -232,13 +241,12 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         outside = _outside_share(logits, batch[1], batch[2], batch[0].shape[-1] / logits.shape[-1])
         return loss + conf.get("outside_weight", 0.0) * outside, actual, outside
 
-    steps = iter(range(1, conf["iters"] + 1))
+    steps = itertools.count(1)
 
     def step():
         model.train(init is None)  # an imported model's BatchNorms are folded: eval mode throughout
-        every = conf.get("whole_every")
-        batch = _batch(whole, conf["whole_batch"]) if every and next(steps) % every == 0 else \
-            _batch(sampler, conf["batch"])
+        n = next(steps)
+        batch = _batch(whole, conf["whole_batch"]) if every and n % every == 0 else _batch(sampler, conf["batch"])
         if conf["interactive"]:
             model.eval()  # the earlier rounds as at inference (BatchNorm's running statistics)
             batch = _interactive(model, batch, conf["prompts"], rng)
