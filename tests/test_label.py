@@ -41,6 +41,8 @@ def _write(tmp_path, data) -> Path:
     ({"objects": [{"id": 5, "kind": "appeared", "prompts": [{"frame": 1, "points": [[3, 3]], "labels": [0]}]}]},
      "positive point"),
     ({"objects": [], "no_change_frames": [70]}, "no_change_frames"),
+    ({"objects": [], "keep": [130, "131"]}, "'keep' must be a list of integers"),
+    ({"objects": [], "remove": [130], "keep": [130, 131]}, r"\[130\] are both in 'remove' and in 'keep'"),
 ])
 def test_a_malformed_prompts_file_names_the_entry(tmp_path, data, message):
     with pytest.raises(InputError, match=message):
@@ -52,11 +54,11 @@ def test_prompts_round_trip(tmp_path):
                          "prompts": [{"frame": 5, "box": [1, 2, 30, 40], "points": [[10, 10], [3, 4]],
                                       "labels": [1, 0]},
                                      {"frame": 2, "points": [[5, 6]]}]}],
-            "remove": [9], "no_change_frames": [3]}
+            "remove": [9], "keep": [130], "no_change_frames": [3]}
     loaded = prompts.load(_write(tmp_path, data), GIVEN)
     assert [p.frame for p in loaded.objects[0].prompts] == [2, 5]  # sorted by frame
     again = prompts.load(_write(tmp_path, prompts.dump(loaded)), GIVEN)
-    assert again == loaded and again.remove == {9} and again.no_change_frames == {3}
+    assert again == loaded and again.remove == {9} and again.keep == {130} and again.no_change_frames == {3}
 
 
 def test_consensus_keeps_what_a_majority_of_warps_agree_on():

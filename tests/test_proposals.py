@@ -21,6 +21,9 @@ from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, Proposal
                                         unmarked)
 from annotator.label.tracks import ObjectTrack
 from annotator.label.union import UNMARKED
+from annotator.geometry import PinholeCamera
+from annotator.warps.colmap import Model3D
+from annotator.warps.coverage import ViewCoverage
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
 RUN = ["--query", str(EXAMPLE / "query.mp4"), "--aux", str(EXAMPLE / "auxiliary.mp4"), "--ref",
@@ -95,6 +98,72 @@ def test_objects_vscdnet_marks_on_fewer_than_half_their_keyframes_are_rejected_u
     assert "1 of 3 keyframes" in proposed[129].status
     assert proposed[128].evidence == 1.0 and proposed[131].evidence == 0.5
     assert abs(proposed[129].record()["evidence"] - 1 / 3) < 1e-3
+
+
+class _Keypoints:
+    """The query's keypoints per working frame (what the coverage test reads of a FeatureSet)."""
+
+    def __init__(self, xy: np.ndarray):
+        self.xy = xy
+
+    def keypoints(self, frame: int) -> np.ndarray:
+        return self.xy
+
+
+def _coverage(registered: int) -> ViewCoverage:
+    """A model whose query keyframes (working 0, 5, 10) observe points A (keypoints at working x 15-20, inside
+    the left tracks' masks) 2 m in front of the reference's cameras, and points B (x 35-40) behind them;
+    ``registered`` of the reference's 4 keyframes are placed."""
+    camera = PinholeCamera(50.0, 50.0, 49.5, 24.5, 100, 50)
+    points = np.array([[x, y, 2.0] for x in (-0.1, 0.1) for y in (-0.1, 0.1)] +
+                      [[x, y, -2.0] for x in (-0.1, 0.1) for y in (-0.1, 0.1)])
+    xy = np.array([[15, 20], [16, 22], [18, 25], [20, 30], [35, 20], [36, 22], [38, 25], [40, 30]], np.float32)
+    model = Model3D(True, "exact", camera, {"query": {w: np.eye(4) for w in (0, 5, 10)}}, points,
+                    {("query", w): (np.arange(8), np.arange(8)) for w in (0, 5, 10)})
+    return ViewCoverage("reference", model, [0, 1, 2, 3], {k: np.eye(4) for k in range(registered)}), xy
+
+
+def test_an_appeared_object_no_reference_view_shows_is_rejected_unless_corrected(tmp_path):
+    """VSCDNet marks whatever stands where the reference never looked: an appeared object whose 3-D points lie
+    in no reference view is rejected as "not seen in the reference" — only where enough of the reference's
+    views are known, never against a person's correction, and kept where the prompts file says "keep"."""
+    maps, frames = _maps_and_frames()
+    cases = ((3, set(), [128, 130]), (2, set(), [128, 129, 130]), (3, {129}, [128, 129, 130]))
+    for registered, keep, kept_ids in cases:
+        coverage, xy = _coverage(registered)
+        source = ProposalSource(confs["vscdnet"], {}, Prompts(keep=keep), "bundled", {}, {"query": _Keypoints(xy)},
+                                tmp_path, coverage=coverage)
+        tracks = [_track(128, {w: slice(10, 25) for w in (0, 5, 10)}),  # points A: in the reference's view
+                  _track(129, {w: slice(30, 45) for w in (0, 5, 10)}),  # points B: behind every reference camera
+                  _track(130, {w: slice(34, 41) for w in (0, 5, 10)})]  # the same points, another object
+        box = Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95)
+        proposed = {t.id: Proposal("appeared", "query", [0, 10, 20], box, 0.95, True, t.id, "confirmed")
+                    for t in tracks}
+        proposed[130].status = "confirmed, corrected by the prompts file"
+        source.proposals = list(proposed.values())
+        kept = source._merged(tracks, proposed, {"query": frames}, maps)
+        assert [t.id for t in kept] == kept_ids
+        if keep:  # the person's word: kept, saying what the check would have done
+            assert proposed[129].confirmed and proposed[129].in_reference is False
+            assert proposed[129].status.startswith("confirmed, kept by the prompts file (else rejected: not seen")
+        elif registered == 3:
+            assert proposed[128].in_reference is True and proposed[128].record()["in_reference"] is True
+            assert not proposed[129].confirmed and proposed[129].in_reference is False
+            assert proposed[129].status.startswith("rejected: not seen in the reference")
+        else:  # half the reference's views unknown: "no view shows it" means nothing
+            assert not coverage.usable and proposed[129].in_reference is None and proposed[129].confirmed
+
+
+def test_view_coverage_counts_the_points_inside_each_placed_view():
+    coverage, _ = _coverage(3)
+    front, behind = coverage.model.points[:4], coverage.model.points[4:]
+    assert coverage.usable and coverage.registered_share == 0.75
+    assert coverage.shares(front).tolist() == [1.0, 1.0, 1.0] and coverage.shares(behind).tolist() == [0.0] * 3
+    assert coverage.sees(front) is True and coverage.sees(behind) is False
+    assert coverage.sees(np.concatenate([front[:1], behind])) is False  # 1 of 5 points: below min_share
+    wide = np.array([[0.0, 0.0, 2.0], [3.0, 0.0, 2.0]])  # the second projects far right of the image
+    assert coverage.shares(wide).tolist() == [0.5] * 3 and coverage.sees(wide) is True
+    assert coverage.sees(np.zeros((0, 3))) is None
 
 
 def test_an_appeared_region_touching_a_disappeared_objects_place_is_cut_to_the_appeared_part():

@@ -151,6 +151,63 @@ def test_reconstruction_is_deterministic_and_keyed(tmp_path):
     assert rebuilt.camera.fx == 250.0 and (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns != stamp
 
 
+def _similarity(X: np.ndarray, Y: np.ndarray):
+    """Least-squares s, R, t with Y ≈ s R X + t (Umeyama)."""
+    mx, my = X.mean(0), Y.mean(0)
+    U, S, Vt = np.linalg.svd((Y - my).T @ (X - mx) / len(X))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / (X - mx).var(0).sum()
+    return s, R, my - s * R @ mx
+
+
+def test_reference_views_are_placed_in_the_query_and_auxiliary_model(tmp_path):
+    """The view-coverage stage places the reference's keyframes into a model built without them: against the
+    exact poses, their rotations relative to the query's and their positions (the model aligned to the truth
+    by its query and auxiliary cameras) are right; a second call reads them back from the cache."""
+    from pathlib import Path
+
+    from annotator.warps import coverage
+
+    pair = Path(__file__).parent.parent / "examples" / "pair_0000"
+    meta = json.loads((pair / "meta.json").read_text())
+    recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary")}
+    m = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
+    model = colmap.reconstruct(colmap.confs["default"], m, tmp_path,
+                               PinholeCamera.from_dict(meta["camera"]))
+    assert model.ok, model.reason
+    conf = dict(coverage.confs["default"], keyframes=12)
+    views = coverage.main(conf, chain.confs["default"], model, m, "reference", pair / "reference.mp4", tmp_path)
+    assert len(views.keyframes) == 12 and views.usable  # measured: 9 of 12 (the others face away from the query's)
+    gt = json.loads((pair / "gt" / "cameras.json").read_text())
+    ref_frames = json.loads((tmp_path / "frames" / "reference-keyframes" / "index.json").read_text())["source_indices"]
+
+    def centre(T):
+        return -T[:3, :3].T @ T[:3, 3]
+
+    known = [(rec, f) for rec in recs for f in model.poses[rec]]
+    source = {rec: m.frames[rec].source_indices for rec in recs}
+    s, R, t = _similarity(np.array([centre(model.poses[r][f]) for r, f in known]),
+                          np.array([centre(np.array(gt[r][source[r][f]])) for r, f in known]))
+    rotation_errors, position_errors = [], []
+    q = sorted(model.poses["query"])[len(model.poses["query"]) // 2]
+    true_q = np.array(gt["query"][source["query"][q]])
+    for f, T in views.poses.items():
+        true = np.array(gt["reference"][ref_frames[f]])
+        est_rel, true_rel = model.poses["query"][q][:3, :3] @ T[:3, :3].T, true_q[:3, :3] @ true[:3, :3].T
+        rotation_errors.append(np.degrees(np.arccos(np.clip((np.trace(est_rel @ true_rel.T) - 1) / 2, -1, 1))))
+        position_errors.append(np.linalg.norm(s * R @ centre(T) + t - centre(true)))
+    # what the test of an object's place needs: 1° is 5 px of this 320-px, 60° view, well below an object's size
+    # (measured: median 0.72°, worst 2.0°; positions median 4.7 cm, worst 6.7 cm, in a 4-6 m room)
+    assert np.median(rotation_errors) < 1.0 and max(rotation_errors) < 3.0 and np.median(position_errors) < 0.1
+    cache = tmp_path / "coverage" / "reference.npz"
+    stamp = cache.stat().st_mtime_ns
+    again = coverage.main(conf, chain.confs["default"], model, m, "reference", pair / "reference.mp4", tmp_path)
+    assert cache.stat().st_mtime_ns == stamp and sorted(again.poses) == sorted(views.poses)
+    for f in views.poses:
+        np.testing.assert_allclose(again.poses[f], views.poses[f])
+
+
 def test_discs_are_the_union_of_drawn_circles():
     """The hull's projection splats its voxels with one dilation per radius: the pixels must be exactly
     those of drawing every disc, also for discs cut by the frame's border."""

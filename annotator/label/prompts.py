@@ -9,6 +9,7 @@
          "prompts": [{"frame": 3, "box": [x0, y0, x1, y1], "points": [[x, y]], "labels": [1]}]}
       ],
       "remove": [7],
+      "keep": [131],
       "no_change_frames": [100, 101]
     }
 
@@ -17,8 +18,9 @@ recording, or, with ``"recording": "reference"``, in the reference where no auxi
 it). Frames are numbers of the recording as given (before any sampling); coordinates are pixels
 of its frames as given (x right, y down). One prompt on one frame is enough: the object is
 propagated to every frame where it stays visible; prompts on more frames correct it from there.
-``remove`` drops objects by id (e.g. proposals); ``no_change_frames`` are query frames whose
-label is empty whatever the objects say.
+``remove`` drops objects by id (e.g. proposals); ``keep`` keeps proposals by id that a check after
+their tracking rejected (labels.json lists each with its status, e.g. "rejected: not seen in the
+reference"); ``no_change_frames`` are query frames whose label is empty whatever the objects say.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class ObjectPrompt:
 class Prompts:
     objects: list[ObjectPrompt] = field(default_factory=list)
     remove: set[int] = field(default_factory=set)
+    keep: set[int] = field(default_factory=set)
     no_change_frames: set[int] = field(default_factory=set)
 
 
@@ -111,8 +114,8 @@ def load(path: Path, recordings: dict[str, tuple[int, tuple[int, int]]]) -> Prom
         raise InputError(f"{path}: no such prompts file") from None
     except (OSError, ValueError) as e:
         raise InputError(f"{path}: not a readable JSON prompts file ({e})") from None
-    if not isinstance(data, dict) or set(data) - {"objects", "remove", "no_change_frames"}:
-        raise InputError(f"{path}: expected an object with 'objects', 'remove', 'no_change_frames'")
+    if not isinstance(data, dict) or set(data) - {"objects", "remove", "keep", "no_change_frames"}:
+        raise InputError(f"{path}: expected an object with 'objects', 'remove', 'keep', 'no_change_frames'")
     entries = data.get("objects", [])
     if not isinstance(entries, list):
         raise InputError(f"{path}: 'objects' must be a list")
@@ -147,11 +150,14 @@ def load(path: Path, recordings: dict[str, tuple[int, tuple[int, int]]]) -> Prom
         label = entry.get("label", "")
         out.objects.append(ObjectPrompt(oid, kind, recording, tuple(sorted(parsed, key=lambda p: p.frame)),
                                         label if isinstance(label, str) else str(label)))
-    for key, target in (("remove", out.remove), ("no_change_frames", out.no_change_frames)):
+    for key, target in (("remove", out.remove), ("keep", out.keep), ("no_change_frames", out.no_change_frames)):
         values = data.get(key, [])
         if not isinstance(values, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in values):
             raise InputError(f"{path}: '{key}' must be a list of integers")
         target.update(values)
+    both = sorted(out.remove & out.keep)
+    if both:
+        raise InputError(f"{path}: id(s) {both} are both in 'remove' and in 'keep'; give each in one of them")
     frames = recordings["query"][0]
     bad = sorted(f for f in out.no_change_frames if not 0 <= f < frames)
     if bad:
@@ -172,4 +178,5 @@ def dump(prompts: Prompts) -> dict:
 
     return {"objects": [{"id": o.id, "kind": o.kind, "recording": o.recording, "label": o.label,
                          "prompts": [frame(p) for p in o.prompts]} for o in prompts.objects],
-            "remove": sorted(prompts.remove), "no_change_frames": sorted(prompts.no_change_frames)}
+            "remove": sorted(prompts.remove), "keep": sorted(prompts.keep),
+            "no_change_frames": sorted(prompts.no_change_frames)}

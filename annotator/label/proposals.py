@@ -44,6 +44,7 @@ from annotator.label.propagate import Motion, PromptSource, _predict, box_of, wo
 from annotator.label.tracks import MaskSource, ObjectTrack
 from annotator.matching.features import FeatureSet
 from annotator.metrics import iou
+from annotator.warps.coverage import ViewCoverage
 
 confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "link_iou": 0.3, "link_gap": 2,
                      "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "min_evidence": 0.5, "split_seeds": 4,
@@ -88,6 +89,7 @@ class Proposal:
     status: str = ""  # confirmed | rejected: why | removed by the prompts file | a person's object there
     sightings: list[Candidate] = field(default_factory=list)  # the largest one per keyframe: the object's prompts
     evidence: float | None = None  # the share of its track's keyframes where VSCDNet marks its mask (tracked ones)
+    in_reference: bool | None = None  # appeared: whether a reference view shows its 3-D points (None: not known)
 
     def prompt(self) -> ObjectPrompt:
         """A box on every keyframe it was seen on: propagation restarts from each, so the track covers the
@@ -100,7 +102,8 @@ class Proposal:
         return {"id": self.id, "kind": self.kind, "recording": self.recording, "frames": self.frames,
                 "frame": self.best.frame, "box": [round(v, 1) for v in self.best.box],
                 "score": round(self.score, 3),
-                "evidence": None if self.evidence is None else round(self.evidence, 3), "status": self.status}
+                "evidence": None if self.evidence is None else round(self.evidence, 3),
+                "in_reference": self.in_reference, "status": self.status}
 
 
 def _overlap(a: ObjectTrack, b: ObjectTrack) -> float:
@@ -371,16 +374,23 @@ def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str
 class ProposalSource(MaskSource):
     """The objects of a prompts file plus the confirmed proposals, each propagated by the segmenter.
 
-    The prompts file wins: ``remove`` drops proposals by id; a prompted object with a proposal's id
-    adds its prompts to that proposal (a correction); a proposal whose box lies on a person's object of
-    the same recording (box IoU ≥ ``link_iou`` on the proposal's frame) is dropped for it."""
+    The prompts file wins: ``remove`` drops proposals by id; ``keep`` keeps one that a check after its
+    tracking rejects; a prompted object with a proposal's id adds its prompts to that proposal (a
+    correction); a proposal whose box lies on a person's object of the same recording (box IoU ≥
+    ``link_iou`` on the proposal's frame) is dropped for it.
+
+    ``coverage`` (the reference's views in the reconstruction, where there is one): an appeared object
+    whose 3-D points no reference view shows is rejected — VSCDNet marks whatever stands where the
+    reference never looked, and an unchanged object there cannot be told from an appeared one."""
 
     name = "prompt + proposal"
 
     def __init__(self, conf: dict, propagate_conf: dict, prompts: Prompts, segmenter: str,
-                 recordings: dict[str, Path], features: dict[str, FeatureSet], work: Path, progress: bool = True):
+                 recordings: dict[str, Path], features: dict[str, FeatureSet], work: Path, progress: bool = True,
+                 coverage: ViewCoverage | None = None):
         self.conf, self.propagate_conf, self.prompts, self.segmenter = conf, propagate_conf, prompts, segmenter
         self.recordings, self.features, self.work, self.progress = recordings, features, Path(work), progress
+        self.coverage = coverage
         self.proposals: list[Proposal] = []
         self.recomputed: list[int] = []
 
@@ -424,7 +434,8 @@ class ProposalSource(MaskSource):
         machine = self._source(Prompts(objects))
         proposed_tracks = self._merged(machine.tracks(frames), proposed, frames, maps)
         for t in proposed_tracks:
-            t.source = "proposal (vscdnet)" + (", corrected by a prompt" if t.id in corrections else "")
+            t.source = "proposal (vscdnet)" + (", corrected by a prompt" if t.id in corrections else
+                                               ", kept by the prompts file" if t.id in self.prompts.keep else "")
         self.recomputed = people.recomputed + machine.recomputed
         return tracks + proposed_tracks
 
@@ -432,8 +443,8 @@ class ProposalSource(MaskSource):
                 maps: ChangeMaps) -> list[ObjectTrack]:
         """Tracks of one object proposed twice merged (mean mask IoU ≥ ``merge_iou`` on their common frames);
         rejected candidates lying on a track count as its sightings; objects seen on fewer than :func:`needed`
-        keyframes in all, or whose mask VSCDNet marks on fewer than half of their keyframes, are rejected; a
-        person's correction keeps an object."""
+        keyframes in all, whose mask VSCDNet marks on fewer than half of their keyframes, or (appeared) whose
+        place no reference view shows are rejected; a person's correction, or ``keep``, keeps an object."""
         kept: list[ObjectTrack] = []
         for t in sorted(tracks, key=lambda t: -len(t.masks)):
             same = next((k for k in kept if k.kind == t.kind and k.recording == t.recording
@@ -459,15 +470,40 @@ class ProposalSource(MaskSource):
             p.evidence = float(np.mean(marked)) if marked else None
             if "corrected" in p.status:
                 out.append(t)
-            elif len(p.frames) < needed(self.conf, maps, t.kind):
-                p.confirmed, p.status = False, f"rejected: seen on {len(p.frames)} keyframe(s) only"
-            elif p.evidence is not None and p.evidence < 0.5:
-                p.confirmed, p.status = False, (f"rejected: mostly unchanged (VSCDNet marks its mask on "
-                                                f"{sum(marked)} of {len(marked)} keyframes)")
-            else:
-                t.unmarked = unmarked(t, values, self.conf["min_evidence"])
-                out.append(t)
+                continue
+            why = self._rejection(t, p, maps, marked)
+            if why is not None and t.id not in self.prompts.keep:
+                p.confirmed, p.status = False, f"rejected: {why}"
+                continue
+            if why is not None:
+                p.status = f"confirmed, kept by the prompts file (else rejected: {why})"
+            t.unmarked = unmarked(t, values, self.conf["min_evidence"])
+            out.append(t)
         return out
+
+    def _rejection(self, track: ObjectTrack, p: Proposal, maps: ChangeMaps, marked: list[bool]) -> str | None:
+        """Why a tracked proposal is not an object (None: it is one)."""
+        if len(p.frames) < needed(self.conf, maps, track.kind):
+            return f"seen on {len(p.frames)} keyframe(s) only"
+        if p.evidence is not None and p.evidence < 0.5:
+            return f"mostly unchanged (VSCDNet marks its mask on {sum(marked)} of {len(marked)} keyframes)"
+        if track.kind == "appeared" and self._in_reference(track, p) is False:
+            return "not seen in the reference (no reference view shows its place; it cannot be told from an " \
+                   "unchanged object)"
+        return None
+
+    def _in_reference(self, track: ObjectTrack, p: Proposal) -> bool | None:
+        """Whether a reference view shows the 3-D points the query observes inside the track's masks (on its
+        frames registered in the reconstruction); None where it cannot be told. Kept on ``p``."""
+        cov = self.coverage
+        if cov is None or not cov.usable or track.recording not in cov.model.poses:
+            return None
+        keypoints = self.features[track.recording]
+        ids = [cov.model.object_points(track.recording, w, keypoints.keypoints(w), mask)
+               for w, mask in track.masks.items() if cov.model.registered(track.recording, w)]
+        points = cov.model.points[np.unique(np.concatenate(ids))] if ids else np.zeros((0, 3))
+        p.in_reference = cov.sees(points)
+        return p.in_reference
 
     def record(self) -> dict:
         """What labels.json says of the discovery: the method and every candidate group with its status."""

@@ -32,17 +32,28 @@ class MatchedRecordings:
     verifiers: dict[str, PairVerifier]  # the verified matches of every tried pair
 
 
+def _ingest_conf(conf: dict, sampling: dict | None) -> dict:
+    """The conf's ingest settings, with ``sampling`` (e.g. {"stride": 5} or {"keyframes": 32}) replacing its
+    frame sampling."""
+    if not sampling:
+        return conf["ingest"]
+    return {**{k: v for k, v in conf["ingest"].items() if k not in ("stride", "every_s", "keyframes")}, **sampling}
+
+
+def describe(conf: dict, name: str, path: Path, out: Path, sampling: dict | None = None,
+             progress: bool = True) -> tuple[FrameSet, FeatureSet]:
+    """One more recording's working frames and features, cached under ``out`` as :func:`main` caches its own
+    (e.g. the reference's keyframes for the view-coverage stage, where the job matches no reference)."""
+    frames = ingest.main(_ingest_conf(conf, sampling), path, out, name=name, progress=progress)
+    return frames, features.main(conf["features"], frames, out, progress=progress)
+
+
 def main(conf: dict, recordings: dict[str, Path], out: Path, targets=("auxiliary", "reference"),
          progress: bool = True, query_sampling: dict | None = None) -> MatchedRecordings:
     """``recordings`` maps "query" and each target name to a video or folder; ``query_sampling``
     (e.g. {"stride": 5} or {"keyframes": 32}) samples the query only, the targets keep every frame."""
-    def ingest_conf(name: str) -> dict:
-        if name != "query" or not query_sampling:
-            return conf["ingest"]
-        return {**{k: v for k, v in conf["ingest"].items() if k not in ("stride", "every_s", "keyframes")},
-                **query_sampling}
-
-    frame_sets = {name: ingest.main(ingest_conf(name), path, out, name=name, progress=progress)
+    frame_sets = {name: ingest.main(_ingest_conf(conf, query_sampling if name == "query" else None), path, out,
+                                    name=name, progress=progress)
                   for name, path in recordings.items()}
     sizes = {f.size for f in frame_sets.values()}
     if len(sizes) > 1:

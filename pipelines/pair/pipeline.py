@@ -2,7 +2,8 @@
 conf name (hloc's shape: each stage reads the files the previous one wrote, under ``out/work``).
 
     ingest → features → retrieval → matches (query → auxiliary; query → reference where an object is prompted there)
-           → colmap (unless --warp homography) → tracks (proposals + prompts, propagated by the segmenter;
+           → colmap (unless --warp homography) → coverage (with proposals: the reference's views in it)
+           → tracks (proposals + prompts, propagated by the segmenter;
            or any mask source) → union (labels/, labels/coco.json) → review.rrd
 """
 
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,11 +24,11 @@ from annotator.label import prompts as prompts_file
 from annotator.label import proposals, propagate, review, union
 from annotator.label.tracks import MaskSource
 from annotator.matching import chain
-from annotator.warps import colmap
+from annotator.warps import colmap, coverage
 
 SUMMARY = "summary.json"
-confs = {"default": {"chain": "default", "colmap": "default", "propagate": "default", "proposals": "vscdnet",
-                     "union": "default"}}
+confs = {"default": {"chain": "default", "colmap": "default", "coverage": "default", "propagate": "default",
+                     "proposals": "vscdnet", "union": "default"}}
 
 
 @dataclass
@@ -101,13 +103,18 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
         intrinsics = PinholeCamera(*inputs.intrinsics, *fq.source_size).scaled(*fq.size) if inputs.intrinsics else None
         model = colmap.reconstruct(colmap.confs[conf["colmap"]], matched, work, intrinsics, verbose=verbose)
         lap("colmap")
+    views = None
+    if model is not None and inputs.source is None and inputs.proposals and inputs.reference is not None:
+        views = coverage.main(coverage.confs[conf["coverage"]], chain.confs[conf["chain"]], model, matched,
+                              "reference", inputs.reference, work, progress)
+        lap("coverage")
     source = inputs.source
     propagate_conf = dict(propagate.confs[conf["propagate"]], restrict_masks=inputs.restrict_masks,
                           refine_masks=inputs.refine_masks)
     if source is None and inputs.proposals:
         source = proposals.ProposalSource(proposals.confs[conf["proposals"]], propagate_conf,
                                           prompts, inputs.segmenter, given_recordings, matched.features, work,
-                                          progress)
+                                          progress, views)
     elif source is None:
         source = propagate.PromptSource(propagate_conf, prompts, inputs.segmenter,
                                         matched.features, work / "objects", progress)
@@ -131,6 +138,7 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
                "frames_flagged": sum(bool(r["flags"]) for r in records), "labels": str(labels),
                "coco": str(labels / "coco.json"), "review": str(rrd),
                "reconstruction": colmap.summary(model, frames) if model is not None else None,
+               "reference_views": views.summary() if views is not None else None,
                "recomputed_objects": getattr(source, "recomputed", None),
                "per_object": {t.id: {"kind": t.kind, "source": t.source, "frames": len(t.masks), "stops": t.stops}
                               for t in tracks},
@@ -141,9 +149,11 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
 
 
 def _proposal_counts(record: dict | None) -> dict | None:
+    """Candidates per status, the details (figures, ids, what a rejection measured) left out: e.g.
+    "rejected: not seen in the reference" apart from "rejected: mostly unchanged"."""
     if record is None:
         return None
-    statuses = [c["status"].split(":")[0].split(",")[0] for c in record["candidates"]]
+    statuses = [re.sub(r"\d+(\.\d+)?", "N", c["status"].split(" (")[0].split(",")[0]) for c in record["candidates"]]
     return {s: statuses.count(s) for s in sorted(set(statuses))}
 
 
@@ -159,6 +169,8 @@ def table(result: dict) -> str:
                      f"stopped: {stops}")
     if result["reconstruction"] is not None:
         lines.append("  " + colmap.summary_line(result["reconstruction"]))
+    if result.get("reference_views") is not None:
+        lines.append("  " + coverage.summary_line(result["reference_views"]))
     lines += [f"labels: {result['labels']} (COCO-RLE: {result['coco']})", f"review: {result['review']}  "
               f"(annotate review {Path(result['labels']).parent})"]
     return "\n".join(lines)

@@ -1,0 +1,170 @@
+"""View coverage: which places another recording's cameras see, in the reconstruction's frame.
+
+Automatic discovery asks VSCDNet what a query frame shows that the reference does not; where the
+reference never looked, *everything* there is "not in the reference", and an unchanged object gets
+proposed as appeared (on the validation pairs 6 of 10 invented objects; a person could not call them
+changed either). This stage places the reference's keyframes in the query + auxiliary reconstruction,
+so that an object's 3-D points can be tested against the reference's views.
+
+Each reference keyframe is registered by absolute pose (RANSAC PnP, then refinement) against the 3-D
+points its most similar reconstructed keyframes observe (retrieval by the job's own vocabulary; the
+descriptors of those observations matched with the chain's matcher). The reconstruction itself is not
+changed: putting the reference into the joint bundle adjustment can fold a good query + auxiliary model
+into a wrong one (one of three test pairs), while an absolute pose fails alone.
+
+Occlusion is not modelled: a point counts as seen by a frame when it projects inside the image in
+front of the camera, so the test errs towards "seen" (it can only keep a proposal that should go).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from annotator.errors import CACHE_ERRORS
+from annotator.geometry import PinholeCamera, opencv_to_colmap_pixels, project
+from annotator.ingest import keyframes_within
+from annotator.io.atomic import atomic_file
+from annotator.matching import chain, match
+from annotator.matching.features import FeatureSet
+from annotator.matching.retrieval import RetrievalIndex, global_descriptors
+from annotator.warps.colmap import Model3D
+
+confs = {"default": {"keyframes": 40, "top_k": 5, "min_inliers": 30, "min_registered": 0.75, "min_share": 0.5}}
+# min_inliers 30 (twice the reconstruction's own 15): cross-recording poses rest on fewer, wider-baseline
+# matches; min_registered 0.75: with a quarter of the reference's views unknown, "no registered view sees it"
+# no longer means "the reference never shows it"; min_share 0.5: a majority of the object's points in one
+# view. All set before measuring, not tuned.
+
+
+@dataclass
+class ViewCoverage:
+    """The registered keyframes of one recording (``poses``: working frame -> cam_from_world) among its
+    ``keyframes`` tried, in the coordinates of ``model``."""
+
+    recording: str
+    model: Model3D
+    keyframes: list[int]
+    poses: dict[int, np.ndarray] = field(default_factory=dict)
+    min_registered: float = 0.75
+    min_share: float = 0.5
+
+    @property
+    def registered_share(self) -> float:
+        return len(self.poses) / len(self.keyframes) if self.keyframes else 0.0
+
+    @property
+    def usable(self) -> bool:
+        """Enough of the recording's views are known for "none of them sees it" to mean something."""
+        return self.model.ok and self.registered_share >= self.min_registered
+
+    def shares(self, points: np.ndarray) -> np.ndarray:
+        """Per registered keyframe (in frame order): the share of ``points`` (N, 3) in its view."""
+        camera = self.model.camera
+        out = []
+        for f in sorted(self.poses):
+            uv, z = project(camera, self.poses[f], points)
+            inside = (z > 0.05) & (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & \
+                (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
+            out.append(float(inside.mean()) if len(points) else 0.0)
+        return np.array(out)
+
+    def sees(self, points: np.ndarray) -> bool | None:
+        """Whether some registered view holds at least ``min_share`` of ``points``; None where it cannot be
+        told (too few views registered, or no points)."""
+        if not self.usable or len(points) == 0:
+            return None
+        return bool((self.shares(points) >= self.min_share).any())
+
+    def summary(self) -> dict:
+        return {"recording": self.recording, "registered": len(self.poses), "keyframes": len(self.keyframes),
+                "usable": self.usable}
+
+
+def summary_line(s: dict) -> str:
+    head = f"{s['recording']} views: {s['registered']}/{s['keyframes']} keyframes placed in the reconstruction"
+    return head + ("; appeared proposals no reference view shows are rejected" if s["usable"] else
+                   "; too few to tell which places the reference never shows (no proposal rejected for it)")
+
+
+def main(conf: dict, chain_conf: dict, model: Model3D, matched, recording: str, path: Path, out: Path,
+         progress: bool = True) -> ViewCoverage:
+    """Register the keyframes of ``recording`` (at ``path``) into ``model``, built from ``matched`` (the
+    matching chain's result, run with ``chain_conf``). Its frames and features are the chain's where the job
+    matched it, else its keyframes are decoded and described here; the poses are cached under
+    ``out/coverage`` on the conf, the reconstruction and the features."""
+    if not model.ok:
+        return ViewCoverage(recording, model, [])
+    if recording in matched.frames:
+        frames, features = matched.frames[recording], matched.features[recording]
+    else:
+        frames, features = chain.describe(chain_conf, f"{recording}-keyframes", path, out,
+                                          {"keyframes": conf["keyframes"]}, progress)
+    keyframes = keyframes_within(len(frames), conf["keyframes"])
+    coverage = ViewCoverage(recording, model, keyframes, min_registered=conf["min_registered"],
+                            min_share=conf["min_share"])
+    known = {r: f for r, f in matched.features.items() if r != recording}
+    key = hashlib.sha1(json.dumps([conf, features.key, {r: f.key for r, f in sorted(known.items())},
+                                   matched.retrieval.key, model.reason, len(model.points)],
+                                  sort_keys=True).encode()).hexdigest()
+    cache = Path(out) / "coverage" / f"{recording}.npz"
+    try:
+        with np.load(cache) as saved:
+            if str(saved["key"]) == key:
+                coverage.poses = {int(f): T for f, T in zip(saved["frames"], saved["poses"])}
+                return coverage
+    except CACHE_ERRORS:
+        pass
+    coverage.poses = _register(conf, model, keyframes, features, known,
+                               global_descriptors(matched.retrieval.vocabulary, features), matched.retrieval)
+    done = sorted(coverage.poses)
+    with atomic_file(cache) as tmp:
+        np.savez(tmp, key=np.array(key), frames=np.array(done, int),
+                 poses=np.array([coverage.poses[f] for f in done]).reshape(-1, 4, 4))
+    return coverage
+
+
+def _register(conf: dict, model: Model3D, keyframes: list[int], features: FeatureSet,
+              model_features: dict[str, FeatureSet], descriptors: np.ndarray,
+              retrieval: RetrievalIndex) -> dict[int, np.ndarray]:
+    import pycolmap
+
+    pycolmap.set_random_seed(0)  # RANSAC: the same poses for the same inputs
+    known = [(rec, f) for rec in sorted(model.poses) if rec in model_features for f in sorted(model.poses[rec])
+             if len(model.observations.get((rec, f), ((), ()))[0])]
+    if not known:
+        return {}
+    database = np.stack([retrieval.descriptors[rec][f] for rec, f in known])
+    cam = _colmap_camera(model.camera)
+    poses = {}
+    for i in keyframes:
+        points2d, points3d = [], []
+        for k in np.argsort(-(database @ descriptors[i]))[:conf["top_k"]]:
+            rec, f = known[k]
+            kp, pt = model.observations[(rec, f)]
+            pairs = match.match_descriptors(match.confs["mnn-ratio"], features.descriptors(i),
+                                            model_features[rec].descriptors(f)[kp])
+            points2d.append(features.keypoints(i)[pairs[:, 0]])
+            points3d.append(model.points[pt[pairs[:, 1]]])
+        points2d, points3d = np.concatenate(points2d), np.concatenate(points3d)
+        if len(points2d) < conf["min_inliers"]:
+            continue
+        found = pycolmap.estimate_and_refine_absolute_pose(opencv_to_colmap_pixels(points2d), points3d, cam)
+        if found is None or found["num_inliers"] < conf["min_inliers"]:
+            continue
+        T = np.eye(4)
+        T[:3] = found["cam_from_world"].matrix()
+        poses[i] = T
+    return poses
+
+
+def _colmap_camera(camera: PinholeCamera):
+    import pycolmap
+
+    cx, cy = opencv_to_colmap_pixels([camera.cx, camera.cy])
+    return pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height,
+                           params=[camera.fx, camera.fy, cx, cy])
