@@ -13,7 +13,8 @@ from annotator.io.atomic import write_json
 from annotator.io.labels import LabelSet
 from annotator.io.pairs import read_meta
 from annotator.label import coco, prompts
-from annotator.label.union import consensus
+from annotator.label.union import agreeing_warps, confs as union_confs, consensus, pick_sources
+from annotator.warps.auto import ObjectWarp
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
 GIVEN = {"query": (66, (320, 240)), "auxiliary": (69, (320, 240)), "reference": (65, (320, 240))}
@@ -70,6 +71,50 @@ def test_consensus_keeps_what_a_majority_of_warps_agree_on():
     assert (three == (a & b)).all()  # two of three
     one, agreement = consensus([c])
     assert (one == c).all() and agreement == 1.0
+
+
+def _square(x: int) -> np.ndarray:
+    mask = np.zeros((40, 60), bool)
+    mask[10:30, x:x + 20] = True
+    return mask
+
+
+def test_disagreeing_warps_give_way_to_the_mode_whose_warps_agree():
+    """Three sources of one object: auto's plane warps land on three places (a plane fitted across a box's
+    faces), the local homographies on one: those are taken. Not where auto's warps agree, not for a mode that
+    agrees no better, and never the visual hull (the same mask for every source, whatever it is worth)."""
+    conf = union_confs["default"]
+
+    def every(plane_x, local_x, hull_x=5):
+        return [{"colmap-plane": ObjectWarp("colmap-plane", _square(p), True, "plane"),
+                 "homography-local": ObjectWarp("homography-local", _square(x), True, "local"),
+                 "colmap-hull": ObjectWarp("colmap-hull", _square(hull_x), True, "hull")}
+                for p, x in zip(plane_x, local_x)]
+
+    def auto_of(warps):
+        return [ObjectWarp("auto", w["colmap-plane"].mask, True, "colmap-plane: views 6° apart; plane") for w in warps]
+
+    scattered = every((0, 14, 28), (20, 21, 22))
+    picked = agreeing_warps(conf, auto_of(scattered), scattered)
+    assert [w.reason.split(":")[0] for w in picked] == ["homography-local"] * 3
+    assert all(np.array_equal(w.mask, s["homography-local"].mask) for w, s in zip(picked, scattered))
+    for case, warps in (("auto's own warps agree", every((20, 21, 22), (0, 14, 28))),
+                        ("nothing agrees better; the hull is never taken", every((0, 14, 28), (2, 16, 30)))):
+        chosen = auto_of(warps)
+        assert agreeing_warps(conf, chosen, warps) is chosen, case
+    chosen = auto_of(scattered)
+    assert agreeing_warps(dict(conf, warp="homography"), chosen, scattered) is chosen
+
+
+def test_warp_sources_are_the_best_matched_frames_with_whole_masks_first():
+    conf = dict(union_confs["default"], sources=3)
+    cut, whole, tiny = np.zeros((40, 60), bool), _square(20), np.zeros((40, 60), bool)
+    cut[25:40, 10:30] = True  # runs off the bottom of its frame
+    tiny[5:8, 5:8] = True  # 9 px < min_pixels
+    masks = {1: cut, 2: whole, 3: tiny, 4: cut, 5: whole, 6: whole}
+    assert pick_sources(conf, [1, 2, 3, 4, 5, 6, 7], masks) == [2, 5, 6]
+    assert pick_sources(conf, [4, 1, 2, 3], masks) == [2, 4, 1]  # cut ones where there are no more whole ones
+    assert pick_sources(conf, [3, 7], masks) == []
 
 
 def test_coco_rle_round_trips_non_square_masks():

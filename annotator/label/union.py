@@ -5,10 +5,12 @@ Appeared objects come from their query tracks. A disappeared object is taken fro
 neighbourhood), each mask warped into the query frame (``auto``: by parallax, homography, COLMAP
 plane or visual hull; ``homography``: 2-D only; ``colmap``: 3-D only), and the label keeps the
 pixels most warps agree on (a strict majority: both of two, two of three), so one bad warp does
-not make a bad label. Every frame and object records its sources, warp modes, a confidence and
-flags: no reliable match, warp rejected, sources disagree, cut by the border, low predicted IoU, not
-marked by VSCDNet (a proposed object's mask there, or in a warp's source frame, is mostly unchanged
-to VSCDNet: propagation may have left the object).
+not make a bad label; whole masks are taken before ones cut by their frame's border, and where the
+sources' ``auto`` warps disagree, the mode whose warps agree best (:func:`agreeing_warps`). Every
+frame and object records its sources, warp modes, a confidence and flags: no reliable match, warp
+rejected, sources disagree, cut by the border, low predicted IoU, not marked by VSCDNet (a proposed
+object's mask there, or in a warp's source frame, is mostly unchanged to VSCDNet: propagation may
+have left the object).
 
 Writes ``<out>/labels/`` (the layout ``annotate score`` reads; frames at the query's own
 resolution) and returns the per-frame records the review logs.
@@ -32,11 +34,13 @@ from annotator.warps import auto, colmap
 from annotator.warps.auto import ObjectWarp
 
 confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou": 0.5, "low_iou": 0.7,
-                     "weak_matches": True}}
+                     "weak_matches": True, "switch_gain": 0.1}}
 # weak_matches: a query frame whose match is flagged (too few verified inliers for the whole frame) still
-# gets the object's warps, each with its own reliability checks, and the flag "weak match"
+# gets the object's warps, each with its own reliability checks, and the flag "weak match"; switch_gain (set
+# before measuring): how much better another mode's warps must agree to replace auto's disagreeing ones
 WARPS = ("auto", "homography", "colmap")
 COLMAP_MODES = ("colmap-hull", "colmap-plane")
+PER_SOURCE_MODES = ("homography-local", "homography-global", "colmap-plane")  # the hull is one for all sources
 UNMARKED = "not marked by VSCDNet"
 
 
@@ -55,6 +59,14 @@ class Inputs:
 
 def touches_border(mask: np.ndarray) -> bool:
     return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+def pick_sources(conf: dict, neighbourhood: list[int], masks: dict[int, np.ndarray]) -> list[int]:
+    """Up to ``sources`` frames of a query frame's matched neighbourhood (best first) that hold the object
+    (≥ ``min_pixels``), whole masks first: a mask cut by its frame's border is a part of the object, and so is
+    its warp, where another view shows all of it."""
+    held = [j for j in neighbourhood if j in masks and masks[j].sum() >= conf["min_pixels"]]
+    return sorted(held, key=lambda j: touches_border(masks[j]))[:conf["sources"]]
 
 
 def consensus(masks: list[np.ndarray]) -> tuple[np.ndarray, float]:
@@ -91,17 +103,18 @@ class _Disappeared:
 
     def into(self, q: int, frame_match) -> tuple[np.ndarray | None, dict]:
         conf, track = self.conf, self.track
-        sources = [j for j in frame_match.neighbourhood
-                   if j in track.masks and track.masks[j].sum() >= conf["min_pixels"]][:conf["sources"]]
+        sources = pick_sources(conf, frame_match.neighbourhood, track.masks)
         if not sources:
             return None, {}
-        warped, rows = [], []
+        every = []
         for j in sources:
             verified = self.inputs.matched.verifiers[track.recording](q, j)
-            warps = auto.object_warps(colmap.confs["default"], self.features.keypoints(j),
-                                      self.query_features.keypoints(q), verified.matches[:, ::-1], j, track.masks[j],
-                                      q, self.size, self.model, track.recording, self.views)
-            w = _pick(warps, conf["warp"])
+            every.append(auto.object_warps(colmap.confs["default"], self.features.keypoints(j),
+                                           self.query_features.keypoints(q), verified.matches[:, ::-1], j,
+                                           track.masks[j], q, self.size, self.model, track.recording, self.views))
+        chosen = agreeing_warps(conf, [_pick(w, conf["warp"]) for w in every], every)
+        warped, rows = [], []
+        for j, w in zip(sources, chosen):
             rows.append({"frame": int(self.inputs.matched.frames[track.recording].source_indices[j]),
                          "mode": w.reason.split(":")[0] if w.mode == "auto" else w.mode, "reliable": w.reliable,
                          "reason": w.reason, "predicted_iou": round(track.scores.get(j, 1.0), 3)})
@@ -121,6 +134,34 @@ class _Disappeared:
         confidence = frame_match.confidence * (agreement if len(warped) > 1 else 0.5) * score
         return mask, {"sources": rows, "agreement": round(agreement, 3), "confidence": round(confidence, 3),
                       "flags": flags, "warped": warped}
+
+
+def agreeing_warps(conf: dict, chosen: list[ObjectWarp], every: list[dict[str, ObjectWarp]]) -> list[ObjectWarp]:
+    """``auto``'s warps, unless its sources disagree (mean IoU < ``agree_iou``): then the per-source mode
+    whose warps from the sources agree best, where it agrees better by ``switch_gain``. A right warp from
+    several frames lands on one place; a wrong one (a plane fitted across a box's faces) lands on several.
+    (The visual hull is drawn from all the object's views at once, the same for every source: its agreement
+    says nothing.)"""
+    masks = [w.mask for w in chosen if w.mask is not None]
+    if conf["warp"] != "auto" or len(masks) < 2:
+        return chosen
+    agreement = consensus(masks)[1]
+    if agreement >= conf["agree_iou"]:
+        return chosen
+    def usable(w: ObjectWarp | None) -> bool:
+        return w is not None and w.reliable and w.mask is not None
+
+    best, best_agreement = None, agreement + conf["switch_gain"]
+    for mode in PER_SOURCE_MODES:
+        options = [w[mode].mask for w in every if usable(w.get(mode))]
+        value = consensus(options)[1] if len(options) >= len(masks) else 0.0
+        if value >= best_agreement:
+            best, best_agreement = mode, value
+    if best is None:
+        return chosen
+    return [ObjectWarp("auto", o.mask, True, f"{best}: its warps agree best ({best_agreement:.2f} against "
+                                             f"{agreement:.2f}); {o.reason}") if usable(o)
+            else ObjectWarp("auto", None, False, f"{best}: not reliable here") for o in (w.get(best) for w in every)]
 
 
 def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Path, list[dict]]:

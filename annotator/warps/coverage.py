@@ -104,12 +104,15 @@ def main(conf: dict, chain_conf: dict, model: Model3D, matched, recording: str, 
     else:
         frames, features = chain.describe(chain_conf, f"{recording}-keyframes", path, out,
                                           {"keyframes": conf["keyframes"]}, progress)
+    if tuple(frames.size) != (model.camera.width, model.camera.height):  # another camera: the intrinsics differ
+        return ViewCoverage(recording, model, [])
     keyframes = keyframes_within(len(frames), conf["keyframes"])
     coverage = ViewCoverage(recording, model, keyframes, min_registered=conf["min_registered"],
                             min_share=conf["min_share"])
     known = {r: f for r, f in matched.features.items() if r != recording}
     key = hashlib.sha1(json.dumps([conf, features.key, {r: f.key for r, f in sorted(known.items())},
-                                   matched.retrieval.key, model.reason, len(model.points)],
+                                   matched.retrieval.key, model.camera.to_dict(),
+                                   hashlib.sha1(np.ascontiguousarray(model.points).tobytes()).hexdigest()],
                                   sort_keys=True).encode()).hexdigest()
     cache = Path(out) / "coverage" / f"{recording}.npz"
     try:
