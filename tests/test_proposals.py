@@ -166,6 +166,31 @@ def test_view_coverage_counts_the_points_inside_each_placed_view():
     assert coverage.sees(np.zeros((0, 3))) is None
 
 
+def test_the_review_shows_the_placed_reference_views_and_each_proposals_verdict(tmp_path):
+    import rerun as rr
+
+    from annotator.label import review
+
+    coverage, _ = _coverage(3)
+    stream = rr.RecordingStream("test")
+    stream.save(str(tmp_path / "review.rrd"))
+    review._log_3d(stream, coverage.model, coverage)
+    stream.flush()
+    stream.disconnect()
+    entities = {chunk.entity_path for chunk in RrdReader(tmp_path / "review.rrd").stream()}
+    assert {f"/world/reference_views/{i:06d}" for i in range(3)} <= entities
+    assert "/world/reference_views/000003" not in entities and "/world/cameras/query/000000" in entities
+    box = Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95)
+    rows = [Proposal("appeared", "query", [0], box, 0.95, True, 128, "confirmed", in_reference=True),
+            Proposal("appeared", "query", [0], box, 0.95, False, 129, "rejected: not seen in the reference",
+                     in_reference=False), Proposal("disappeared", "auxiliary", [0], box, 0.95, True, 130, "confirmed")]
+    table = review._proposal_table({"method": "vscdnet", "model": "bundled", "candidates": [p.record() for p in rows]})
+    lines = table.splitlines()
+    assert "| in the reference |" in lines[2]
+    assert "| seen | confirmed |" in lines[4] and "| never seen | rejected: not seen" in lines[5]
+    assert "| - | confirmed |" in lines[6]
+
+
 def test_an_appeared_region_touching_a_disappeared_objects_place_is_cut_to_the_appeared_part():
     prob = np.zeros((3, 100, 200), np.uint8)
     prob[:, 20:60, 20:120] = 240  # one region: an appeared object (x 20-80) touching a disappeared one's place

@@ -11,7 +11,9 @@
     metrics/per_frame/…            match confidence, label area, flag count; metrics/inliers/…:
                                    a reviewer scrolls the time series to the bad frames
     world/…                        with a reconstruction: the 3-D points and every registered
-                                   camera of the three recordings
+                                   camera of the three recordings; world/reference_views: the
+                                   reference's keyframes placed for the proposals' "seen in the
+                                   reference" test (where it ran)
 
 with a blueprint that lays this out. ``annotate review DIR`` opens it in the viewer.
 """
@@ -66,12 +68,14 @@ def _blueprint(targets: list[str], has_3d: bool, has_proposals: bool = False):
 
 
 def _proposal_table(record: dict) -> str:
-    rows = ["| id | kind | seen in | frames | box (source px) | score | evidence | status |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| id | kind | seen in | frames | box (source px) | score | evidence | in the reference | status |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for c in record["candidates"]:
         evidence = "-" if c.get("evidence") is None else f"{c['evidence']:.2f}"
+        shown = {True: "seen", False: "never seen", None: "-"}[c.get("in_reference")]
         rows.append(f"| {c['id'] or '-'} | {c['kind']} | {c['recording']} | {', '.join(map(str, c['frames']))} | "
-                    f"{', '.join(f'{v:.0f}' for v in c['box'])} | {c['score']:.2f} | {evidence} | {c['status']} |")
+                    f"{', '.join(f'{v:.0f}' for v in c['box'])} | {c['score']:.2f} | {evidence} | {shown} | "
+                    f"{c['status']} |")
     return f"Proposals ({record['method']}, model {record['model']})\n\n" + "\n".join(rows)
 
 
@@ -95,9 +99,11 @@ def _candidates_at(found: list[dict]):
                       colors=[(255, 210, 0) if c["id"] else (150, 150, 150) for c in found])
 
 
-def write(path: Path, matched, model, tracks, records: list[dict], proposals: dict | None = None) -> Path:
+def write(path: Path, matched, model, tracks, records: list[dict], proposals: dict | None = None,
+          views=None) -> Path:
     """Write the recording to ``path`` (under a temporary name, renamed when complete); ``proposals`` is what
-    labels.json says of the automatic proposals, when there were any."""
+    labels.json says of the automatic proposals, when there were any; ``views`` the reference's placed
+    keyframes (``coverage.ViewCoverage``), when they were placed."""
     import rerun as rr
 
     query = matched.frames["query"]
@@ -111,7 +117,7 @@ def write(path: Path, matched, model, tracks, records: list[dict], proposals: di
         for root in ("query", *targets):
             stream.log(root, rr.AnnotationContext(context), static=True)
         if model is not None and model.ok:
-            _log_3d(stream, model, matched)
+            _log_3d(stream, model, views)
         if proposals is not None:
             stream.log("proposals", rr.TextDocument(_proposal_table(proposals), media_type=rr.MediaType.MARKDOWN),
                        static=True)
@@ -148,19 +154,21 @@ def write(path: Path, matched, model, tracks, records: list[dict], proposals: di
     return Path(path)
 
 
-def _log_3d(stream, model, matched) -> None:
+def _log_3d(stream, model, views=None) -> None:
     import rerun as rr
 
     stream.log("world/points", rr.Points3D(model.points, radii=0.005), static=True)
+    cameras = [(f"world/cameras/{rec}/{i:06d}", T) for rec, poses in model.poses.items()
+               for i, T in sorted(poses.items())[::5]]  # every fifth camera: enough to see the paths
+    if views is not None:
+        cameras += [(f"world/reference_views/{i:06d}", T) for i, T in sorted(views.poses.items())]
     cam = model.camera
-    for rec, poses in model.poses.items():
-        for i, cam_from_world in sorted(poses.items())[::5]:  # every fifth camera: enough to see the paths
-            world_from_cam = np.linalg.inv(cam_from_world)
-            entity = f"world/cameras/{rec}/{i:06d}"
-            stream.log(entity, rr.Transform3D(translation=world_from_cam[:3, 3], mat3x3=world_from_cam[:3, :3]),
-                       static=True)
-            stream.log(entity, rr.Pinhole(focal_length=[cam.fx, cam.fy], principal_point=[cam.cx, cam.cy],
-                                          resolution=[cam.width, cam.height], image_plane_distance=0.05), static=True)
+    for entity, cam_from_world in cameras:
+        world_from_cam = np.linalg.inv(cam_from_world)
+        stream.log(entity, rr.Transform3D(translation=world_from_cam[:3, 3], mat3x3=world_from_cam[:3, :3]),
+                   static=True)
+        stream.log(entity, rr.Pinhole(focal_length=[cam.fx, cam.fy], principal_point=[cam.cx, cam.cy],
+                                      resolution=[cam.width, cam.height], image_plane_distance=0.05), static=True)
 
 
 def spawn(path: Path) -> None:

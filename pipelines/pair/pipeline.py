@@ -131,7 +131,7 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
                                  union.Inputs(matched, model, tracks, prompts.no_change_frames,
                                               f"annotate pair ({source.name})", extra), out, force)
     lap("union")
-    rrd = review.write(out / "review.rrd", matched, model, tracks, records, extra["proposals"])
+    rrd = review.write(out / "review.rrd", matched, model, tracks, records, extra["proposals"], views)
     lap("review")
     summary = {"objects": len(tracks), "frames": len(records),
                "frames_with_change": sum(bool(r["ids"].any()) for r in records),
