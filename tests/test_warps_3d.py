@@ -151,21 +151,13 @@ def test_reconstruction_is_deterministic_and_keyed(tmp_path):
     assert rebuilt.camera.fx == 250.0 and (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns != stamp
 
 
-def _similarity(X: np.ndarray, Y: np.ndarray):
-    """Least-squares s, R, t with Y ≈ s R X + t (Umeyama)."""
-    mx, my = X.mean(0), Y.mean(0)
-    U, S, Vt = np.linalg.svd((Y - my).T @ (X - mx) / len(X))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    s = np.trace(np.diag(S) @ D) / (X - mx).var(0).sum()
-    return s, R, my - s * R @ mx
-
-
 def test_reference_views_are_placed_in_the_query_and_auxiliary_model(tmp_path):
     """The view-coverage stage places the reference's keyframes into a model built without them: against the
     exact poses, their rotations relative to the query's and their positions (the model aligned to the truth
     by its query and auxiliary cameras) are right; a second call reads them back from the cache."""
     from pathlib import Path
+
+    from skimage.transform import SimilarityTransform
 
     from annotator.warps import coverage
 
@@ -187,8 +179,8 @@ def test_reference_views_are_placed_in_the_query_and_auxiliary_model(tmp_path):
 
     known = [(rec, f) for rec in recs for f in model.poses[rec]]
     source = {rec: m.frames[rec].source_indices for rec in recs}
-    s, R, t = _similarity(np.array([centre(model.poses[r][f]) for r, f in known]),
-                          np.array([centre(np.array(gt[r][source[r][f]])) for r, f in known]))
+    to_truth = SimilarityTransform.from_estimate(np.array([centre(model.poses[r][f]) for r, f in known]),
+                                                 np.array([centre(np.array(gt[r][source[r][f]])) for r, f in known]))
     rotation_errors, position_errors = [], []
     q = sorted(model.poses["query"])[len(model.poses["query"]) // 2]
     true_q = np.array(gt["query"][source["query"][q]])
@@ -196,7 +188,7 @@ def test_reference_views_are_placed_in_the_query_and_auxiliary_model(tmp_path):
         true = np.array(gt["reference"][ref_frames[f]])
         est_rel, true_rel = model.poses["query"][q][:3, :3] @ T[:3, :3].T, true_q[:3, :3] @ true[:3, :3].T
         rotation_errors.append(np.degrees(np.arccos(np.clip((np.trace(est_rel @ true_rel.T) - 1) / 2, -1, 1))))
-        position_errors.append(np.linalg.norm(s * R @ centre(T) + t - centre(true)))
+        position_errors.append(np.linalg.norm(to_truth(centre(T)[None])[0] - centre(true)))
     # what the test of an object's place needs: 1° is 5 px of this 320-px, 60° view, well below an object's size
     # (measured: median 0.72°, worst 2.0°; positions median 4.7 cm, worst 6.7 cm, in a 4-6 m room)
     assert np.median(rotation_errors) < 1.0 and max(rotation_errors) < 3.0 and np.median(position_errors) < 0.1

@@ -221,10 +221,39 @@ def _convert(rec_model, names: dict[str, tuple[str, int]], m: Inputs) -> Model3D
     return model
 
 
-def _register_remaining(conf: dict, rec_model, model: Model3D, m: Inputs) -> None:
-    """Absolute pose of every non-keyframe against the 3-D points of its nearest keyframes."""
+def correspondences(model: Model3D, descriptors: np.ndarray,
+                    observed: list[tuple[str, int, FeatureSet]]) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoint index, 3-D point index) pairs of one frame: its ``descriptors`` matched to those of the keypoints
+    through which each of ``observed`` (recording, frame, that recording's features) sees the model's points."""
+    kp_ids, pt_ids = [np.zeros(0, int)], [np.zeros(0, int)]
+    for rec, f, feats in observed:
+        kp, pt = model.observations.get((rec, f), (np.zeros(0, int), np.zeros(0, int)))
+        if len(kp) == 0:
+            continue
+        mm = match.match_descriptors(match.confs["mnn-ratio"], descriptors, feats.descriptors(f)[kp])
+        kp_ids.append(mm[:, 0])
+        pt_ids.append(pt[mm[:, 1]])
+    return np.concatenate(kp_ids), np.concatenate(pt_ids)
+
+
+def absolute_pose(camera, keypoints: np.ndarray, points: np.ndarray,
+                  min_inliers: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """A frame's cam_from_world (4 × 4) from its keypoints (OpenCV pixels) and their 3-D points — RANSAC PnP,
+    then refinement (pycolmap; ``camera`` a pycolmap camera) — and the inlier mask; None below ``min_inliers``."""
     import pycolmap
 
+    if len(keypoints) < min_inliers:
+        return None
+    res = pycolmap.estimate_and_refine_absolute_pose(opencv_to_colmap_pixels(keypoints), points, camera)
+    if res is None or res["num_inliers"] < min_inliers:
+        return None
+    T = np.eye(4)
+    T[:3] = res["cam_from_world"].matrix()
+    return T, np.asarray(res["inlier_mask"], bool)
+
+
+def _register_remaining(conf: dict, rec_model, model: Model3D, m: Inputs) -> None:
+    """Absolute pose of every non-keyframe against the 3-D points of its nearest keyframes."""
     cam = next(iter(rec_model.cameras.values()))
     for rec, frame_set in m.frames.items():
         keys = sorted(model.poses.get(rec, {}))
@@ -235,27 +264,12 @@ def _register_remaining(conf: dict, rec_model, model: Model3D, m: Inputs) -> Non
             if i in model.poses[rec]:
                 continue
             near = sorted(keys, key=lambda k: abs(k - i))[:2]
-            p2, p3, kp_ids, pt_ids = [], [], [], []
-            for k in near:
-                kp_k, pt_k = model.observations[(rec, k)]
-                if len(kp_k) == 0:
-                    continue
-                mm = match.match_descriptors(match.confs["mnn-ratio"], feats.descriptors(i), feats.descriptors(k)[kp_k])
-                p2.append(feats.keypoints(i)[mm[:, 0]])
-                p3.append(model.points[pt_k[mm[:, 1]]])
-                kp_ids.append(mm[:, 0])
-                pt_ids.append(pt_k[mm[:, 1]])
-            if not p2 or sum(len(x) for x in p2) < conf["min_pose_inliers"]:
+            kp_ids, pt_ids = correspondences(model, feats.descriptors(i), [(rec, k, feats) for k in near])
+            found = absolute_pose(cam, feats.keypoints(i)[kp_ids], model.points[pt_ids], conf["min_pose_inliers"])
+            if found is None:
                 continue
-            p2, p3 = opencv_to_colmap_pixels(np.concatenate(p2)), np.concatenate(p3)
-            res = pycolmap.estimate_and_refine_absolute_pose(p2, p3, cam)
-            if res is None or res["num_inliers"] < conf["min_pose_inliers"]:
-                continue
-            T = np.eye(4)
-            T[:3] = res["cam_from_world"].matrix()
-            model.poses[rec][i] = T
-            inl = np.asarray(res["inlier_mask"], bool)
-            model.observations[(rec, i)] = (np.concatenate(kp_ids)[inl], np.concatenate(pt_ids)[inl])
+            model.poses[rec][i], inliers = found
+            model.observations[(rec, i)] = (kp_ids[inliers], pt_ids[inliers])
 
 
 def _save(work: Path, model: Model3D, key: dict) -> Model3D:

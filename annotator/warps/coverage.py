@@ -29,9 +29,10 @@ from annotator.errors import CACHE_ERRORS
 from annotator.geometry import PinholeCamera, opencv_to_colmap_pixels, project
 from annotator.ingest import keyframes_within
 from annotator.io.atomic import atomic_file
-from annotator.matching import chain, match
+from annotator.matching import chain
 from annotator.matching.features import FeatureSet
-from annotator.matching.retrieval import RetrievalIndex, global_descriptors
+from annotator.matching.retrieval import RetrievalIndex
+from annotator.warps import colmap
 from annotator.warps.colmap import Model3D
 
 confs = {"default": {"keyframes": 40, "top_k": 5, "min_inliers": 30, "min_registered": 0.75, "min_share": 0.5}}
@@ -50,8 +51,8 @@ class ViewCoverage:
     model: Model3D
     keyframes: list[int]
     poses: dict[int, np.ndarray] = field(default_factory=dict)
-    min_registered: float = 0.75
-    min_share: float = 0.5
+    min_registered: float = confs["default"]["min_registered"]
+    min_share: float = confs["default"]["min_share"]
 
     @property
     def registered_share(self) -> float:
@@ -122,8 +123,10 @@ def main(conf: dict, chain_conf: dict, model: Model3D, matched, recording: str, 
                 return coverage
     except CACHE_ERRORS:
         pass
-    coverage.poses = _register(conf, model, keyframes, features, known,
-                               global_descriptors(matched.retrieval.vocabulary, features), matched.retrieval)
+    described = matched.retrieval.descriptors.get(recording)  # the chain's, where it matched the recording
+    descriptors = {i: described[i] if described is not None else matched.retrieval.vocabulary.vlad(
+        features.descriptors(i)) for i in keyframes}
+    coverage.poses = _register(conf, model, keyframes, features, known, descriptors, matched.retrieval)
     done = sorted(coverage.poses)
     with atomic_file(cache) as tmp:
         np.savez(tmp, key=np.array(key), frames=np.array(done, int),
@@ -132,8 +135,9 @@ def main(conf: dict, chain_conf: dict, model: Model3D, matched, recording: str, 
 
 
 def _register(conf: dict, model: Model3D, keyframes: list[int], features: FeatureSet,
-              model_features: dict[str, FeatureSet], descriptors: np.ndarray,
+              model_features: dict[str, FeatureSet], descriptors: dict[int, np.ndarray],
               retrieval: RetrievalIndex) -> dict[int, np.ndarray]:
+    """Each keyframe's pose against the points its ``top_k`` most similar reconstructed keyframes observe."""
     import pycolmap
 
     pycolmap.set_random_seed(0)  # RANSAC: the same poses for the same inputs
@@ -145,23 +149,12 @@ def _register(conf: dict, model: Model3D, keyframes: list[int], features: Featur
     cam = _colmap_camera(model.camera)
     poses = {}
     for i in keyframes:
-        points2d, points3d = [], []
-        for k in np.argsort(-(database @ descriptors[i]))[:conf["top_k"]]:
-            rec, f = known[k]
-            kp, pt = model.observations[(rec, f)]
-            pairs = match.match_descriptors(match.confs["mnn-ratio"], features.descriptors(i),
-                                            model_features[rec].descriptors(f)[kp])
-            points2d.append(features.keypoints(i)[pairs[:, 0]])
-            points3d.append(model.points[pt[pairs[:, 1]]])
-        points2d, points3d = np.concatenate(points2d), np.concatenate(points3d)
-        if len(points2d) < conf["min_inliers"]:
-            continue
-        found = pycolmap.estimate_and_refine_absolute_pose(opencv_to_colmap_pixels(points2d), points3d, cam)
-        if found is None or found["num_inliers"] < conf["min_inliers"]:
-            continue
-        T = np.eye(4)
-        T[:3] = found["cam_from_world"].matrix()
-        poses[i] = T
+        nearest = [known[k] for k in np.argsort(-(database @ descriptors[i]))[:conf["top_k"]]]
+        kp_ids, pt_ids = colmap.correspondences(model, features.descriptors(i),
+                                                [(rec, f, model_features[rec]) for rec, f in nearest])
+        found = colmap.absolute_pose(cam, features.keypoints(i)[kp_ids], model.points[pt_ids], conf["min_inliers"])
+        if found is not None:
+            poses[i] = found[0]
     return poses
 
 
