@@ -16,8 +16,9 @@ from annotator.io.atomic import write_json
 from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
 from annotator.ingest import FrameSet
+from annotator.label.propagate import confs as propagate_confs
 from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, candidates,
-                                        change_maps, confs, keyframe_evidence, needed, regions, separate,
+                                        change_maps, confs, group, keyframe_evidence, needed, regions, separate,
                                         unmarked)
 from annotator.label.tracks import ObjectTrack
 from annotator.label.union import UNMARKED
@@ -231,6 +232,31 @@ def test_a_region_holding_two_objects_is_split_into_one_candidate_each(tmp_path)
     boxes = sorted(p.box for p in parts)
     assert box_iou(boxes[0], (30, 40, 70, 80)) > 0.8 and box_iou(boxes[1], (80, 40, 120, 80)) > 0.8
     assert separate(confs["vscdnet"], [single], frames, "bundled") == [single]  # one object: kept as it is
+
+
+class _PanningFeatures:
+    """Features of a camera panning left: the scene moves 24 px right per source frame (identical descriptors,
+    so every keypoint matches itself)."""
+
+    def __init__(self):
+        grid = np.stack(np.meshgrid(np.arange(0, 320, 16), np.arange(0, 240, 16)), -1).reshape(-1, 2)
+        self.grid, self.desc = grid.astype(np.float32), np.eye(len(grid), dtype=np.float32)
+
+    def keypoints(self, frame: int) -> np.ndarray:
+        return self.grid + np.float32([24 * frame, 0])
+
+    def descriptors(self, frame: int) -> np.ndarray:
+        return self.desc
+
+
+def test_an_object_leaving_the_frame_is_linked_to_its_cut_region_on_the_next_keyframe():
+    boxes = {0: (153.0, 177.0, 214.0, 216.0), 3: (226.0, 183.0, 288.0, 224.0), 6: (297.0, 194.0, 320.0, 223.0)}
+    found = [Candidate("appeared", "query", f, b, 0.02, 0.95) for f, b in boxes.items()]  # kf 6: cut by the border
+    frames = {"query": FrameSet("query", Path("unused"), "query.mp4", list(range(7)), (320, 240), (320, 240), 15.0, 7)}
+    maps = ChangeMaps(0.5, {"appeared": list(range(0, 96, 3))}, {})  # 32 keyframes: 3 sightings needed
+    features = {"query": _PanningFeatures()}
+    (proposal,) = group(confs["vscdnet"], found, maps, frames, features, propagate_confs["default"])
+    assert proposal.frames == [0, 3, 6] and proposal.confirmed and proposal.id == confs["vscdnet"]["first_id"]
 
 
 def test_confirmation_asks_fewer_keyframes_of_a_recording_that_has_few():

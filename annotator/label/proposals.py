@@ -14,7 +14,8 @@ Each keyframe's mask (the model's calibrated threshold, regions ≥ ``min_area``
 one candidate box per region — per object where the segmenter finds several objects in one region
 (:func:`separate`: VSCDNet's blobs run neighbouring changed objects together). Candidates on
 neighbouring keyframes of one recording are the same object when the feature motion between the two
-frames carries one box onto the other (box IoU ≥ ``link_iou``). A group is **confirmed** when it is
+frames carries one box onto the other (box IoU ≥ ``link_iou``; the carried box cut by the frame's border,
+as the region there is). A group is **confirmed** when it is
 seen on ≥ ``confirm_frames`` keyframes (fewer on a recording with fewer keyframes than ``keyframes``:
 :func:`needed`) or once with a mean probability ≥ ``confirm_score``; it becomes an object prompted by
 a box on every keyframe it was seen on, and is propagated like a person's prompt. A propagated object is then
@@ -132,6 +133,11 @@ def box_iou(a, b) -> float:
     inter = ix * iy
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return inter / union if union > 0 else 0.0
+
+
+def _clipped(box, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """``box`` cut to a frame of ``size`` (w, h)."""
+    return max(box[0], 0.0), max(box[1], 0.0), min(box[2], float(size[0])), min(box[3], float(size[1]))
 
 
 def regions(prob: np.ndarray, threshold: float, min_area: float) -> list[tuple[tuple, float, float, np.ndarray]]:
@@ -339,7 +345,7 @@ def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str
                     moved, _ = motion.move_box(_scale_box(found[i].box, fs, to_source=False), wa, wb, fs.size)
                     if moved is None:
                         continue
-                    moved = _scale_box(moved, fs, to_source=True)
+                    moved = _clipped(_scale_box(moved, fs, to_source=True), fs.source_size)  # regions end there
                     for j in (j for j in members if found[j].frame == b):
                         if box_iou(moved, found[j].box) >= conf["link_iou"]:
                             parent[root(j)] = root(i)
