@@ -16,10 +16,14 @@ from annotator.io.atomic import write_json
 from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
 from annotator.ingest import FrameSet
+from annotator.label.propagate import _predict
 from annotator.label.propagate import confs as propagate_confs
+from annotator.label.prompts import FramePrompt
 from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, candidates,
-                                        change_maps, confs, group, keyframe_evidence, needed, regions, separate,
-                                        unmarked)
+                                        change_maps, click_parts, confs, deepest, group, keyframe_evidence, needed,
+                                        regions, separate, unmarked)
+from annotator.metrics import iou
+from annotator.segment.predictor import Predictor
 from annotator.label.tracks import ObjectTrack
 from annotator.label.union import UNMARKED
 from annotator.geometry import PinholeCamera
@@ -192,6 +196,20 @@ def test_the_review_shows_the_placed_reference_views_and_each_proposals_verdict(
     assert "| - | confirmed |" in lines[6]
 
 
+def test_the_review_shows_the_click_that_prompted_a_proposal_at_the_working_resolution():
+    from annotator.label import review
+
+    _, frames = _maps_and_frames()  # working frames at half the source size
+    clicked = Candidate("appeared", "query", 10, (80.0, 20.0, 120.0, 60.0), 0.01, 0.95, point=(100.0, 30.0))
+    boxed = Candidate("appeared", "query", 10, (10.0, 20.0, 50.0, 60.0), 0.01, 0.95)
+    record = {"candidates": [Proposal("appeared", "query", [10], c, 0.95, True, 128 + k).record()
+                             for k, c in enumerate((clicked, boxed))]}
+    (a, b), = review._candidate_boxes(record, frames).values()
+    assert a["click"] == [50.0, 15.0] and a["box"] == [40.0, 10.0, 60.0, 30.0] and b["click"] is None
+    points = review._clicks_at([a, b])
+    assert np.asarray(points.positions.as_arrow_array().to_pylist()).tolist() == [[50.0, 15.0]]
+
+
 def test_an_appeared_region_touching_a_disappeared_objects_place_is_cut_to_the_appeared_part():
     prob = np.zeros((3, 100, 200), np.uint8)
     prob[:, 20:60, 20:120] = 240  # one region: an appeared object (x 20-80) touching a disappeared one's place
@@ -208,7 +226,7 @@ def test_an_appeared_region_touching_a_disappeared_objects_place_is_cut_to_the_a
     assert all(c.box == (150.0, 70.0, 190.0, 90.0) and c.veto > confs["vscdnet"]["veto"] for c in place)
 
 
-def _two_objects_frame(tmp_path: Path) -> FrameSet:
+def _two_objects_frame(tmp_path: Path, recording: str = "auxiliary") -> FrameSet:
     """One working frame (160 × 120, its own source size): a red and a blue block a little apart on grey."""
     image = np.full((120, 160, 3), 128, np.uint8)
     image[40:80, 30:70] = (200, 30, 30)
@@ -216,7 +234,7 @@ def _two_objects_frame(tmp_path: Path) -> FrameSet:
     root = tmp_path / "frames"
     root.mkdir()
     cv2.imwrite(str(root / "000000.png"), image[..., ::-1])
-    return FrameSet("auxiliary", root, "aux.mp4", [0], (160, 120), (160, 120), 15.0, 1)
+    return FrameSet(recording, root, f"{recording}.mp4", [0], (160, 120), (160, 120), 15.0, 1)
 
 
 def test_a_region_holding_two_objects_is_split_into_one_candidate_each(tmp_path):
@@ -232,6 +250,50 @@ def test_a_region_holding_two_objects_is_split_into_one_candidate_each(tmp_path)
     boxes = sorted(p.box for p in parts)
     assert box_iou(boxes[0], (30, 40, 70, 80)) > 0.8 and box_iou(boxes[1], (80, 40, 120, 80)) > 0.8
     assert separate(confs["vscdnet"], [single], frames, "bundled") == [single]  # one object: kept as it is
+
+
+def test_an_appeared_region_that_holds_part_of_an_object_is_prompted_by_a_click_that_finds_the_whole(tmp_path):
+    frames = {"query": _two_objects_frame(tmp_path, "query")}
+    red = np.zeros((120, 160), bool)
+    red[40:80, 30:70] = True
+    top = np.zeros((120, 160), bool)
+    top[40:54, 30:70] = True  # VSCDNet marks the block's top only (its sides match what the reference shows)
+    wall = np.zeros((120, 160), bool)
+    wall[100:108, 136:146] = True  # a false alarm on the grey wall: a click there takes much of the wall
+
+    def proposal(kind: str, pixels: np.ndarray, confirmed: bool = True) -> Proposal:
+        ys, xs = np.nonzero(pixels)
+        box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+        seen = Candidate(kind, "query", 0, box, float(pixels.mean()), 0.94, pixels=pixels)
+        return Proposal(kind, "query", [0], seen, 0.94, confirmed, 128, sightings=[seen])
+
+    part, whole, gone, alarm, unconfirmed = (proposal("appeared", top), proposal("appeared", red),
+                                             proposal("disappeared", top), proposal("appeared", wall),
+                                             proposal("appeared", top, confirmed=False))
+    click_parts(confs["vscdnet"], [part, whole, gone, alarm, unconfirmed], frames, "bundled")
+    assert part.best.box == (30.0, 40.0, 70.0, 54.0) and part.best.point == (49.0, 46.0)  # the ridge's centre
+    assert part.prompt().prompts == (FramePrompt(0, points=((49.0, 46.0),), labels=(1,)),)
+    assert part.record()["click"] == [49.0, 46.0]
+    predictor = Predictor("bundled", refine=False)
+    predictor.set_image(np.ascontiguousarray(frames["query"].image(0)))
+    by_box, _ = _predict(predictor, FramePrompt(0, part.best.box))
+    by_click, _ = _predict(predictor, part.prompt().prompts[0])
+    assert iou(by_box, red) < 0.5 < 0.9 < iou(by_click, red)  # the box prompts a part, the click the block
+    # a region that boxes its whole object, a disappeared one (a near-same view) and an unconfirmed one keep
+    # their boxes; so does a false alarm whose click runs far beyond its box
+    assert whole.best.point is None and gone.best.point is None and unconfirmed.best.point is None
+    assert whole.prompt().prompts == (FramePrompt(0, whole.best.box),) and whole.record()["click"] is None
+    on_wall, _ = _predict(predictor, FramePrompt(0, points=(deepest(wall),), labels=(1,)))
+    assert on_wall.sum() > confs["vscdnet"]["part_grown"][1] * wall.sum() and alarm.best.point is None
+
+
+def test_the_deepest_point_of_a_region_lies_on_it_even_where_its_centroid_does_not():
+    ring = np.zeros((60, 60), bool)
+    ring[10:50, 10:50] = True
+    ring[20:40, 20:40] = False  # a frame around a hole: the centroid (29.5, 29.5) is in the hole
+    x, y = deepest(ring)
+    assert ring[int(y), int(x)] and not ring[29, 29]
+    assert min(x - 10, 49 - x, y - 10, 49 - y, max(20 - x, x - 39, 20 - y, y - 39)) >= 4  # mid-band, 10 px wide
 
 
 class _PanningFeatures:

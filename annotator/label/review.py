@@ -5,7 +5,9 @@
     query/warped/<id>              a disappeared object's warped mask from every source, before
                                    the majority vote (query/warped/<id>/<k>)
     query/candidates, proposals    the automatic proposals: on their query keyframes their boxes
-                                   (confirmed and rejected), and a table of every candidate group
+                                   (confirmed and rejected), the clicks that prompted those whose
+                                   box held a part of the object (…/clicks), and a table of every
+                                   candidate group
                                    (kind, frames, box, score, evidence, status)
     auxiliary/…, reference/…       the matched frame of each recording with the objects' masks there
     metrics/per_frame/…            match confidence, label area, flag count; metrics/inliers/…:
@@ -80,13 +82,14 @@ def _proposal_table(record: dict) -> str:
 
 
 def _candidate_boxes(record: dict | None, query) -> dict[int, list[dict]]:
-    """Query-keyframe candidates by source frame, boxes scaled to the working frames."""
+    """Query-keyframe candidates by source frame, boxes (and clicks) scaled to the working frames."""
     sx, sy = query.size[0] / query.source_size[0], query.size[1] / query.source_size[1]
     out: dict[int, list[dict]] = {}
     for c in (record or {}).get("candidates", []):
         if c["recording"] == "query":
             x0, y0, x1, y1 = c["box"]
-            out.setdefault(c["frame"], []).append(dict(c, box=[x0 * sx, y0 * sy, x1 * sx, y1 * sy]))
+            click = None if c.get("click") is None else [c["click"][0] * sx, c["click"][1] * sy]
+            out.setdefault(c["frame"], []).append(dict(c, box=[x0 * sx, y0 * sy, x1 * sx, y1 * sy], click=click))
     return out
 
 
@@ -97,6 +100,16 @@ def _candidates_at(found: list[dict]):
                       array_format=rr.Box2DFormat.XYXY,
                       labels=[f"proposed {c['id']}" if c["id"] else "rejected candidate" for c in found],
                       colors=[(255, 210, 0) if c["id"] else (150, 150, 150) for c in found])
+
+
+def _clicks_at(found: list[dict]):
+    """The clicks that prompted proposals instead of their boxes (an appeared region that held a part of its
+    object)."""
+    import rerun as rr
+
+    clicked = [c for c in found if c.get("click") is not None]
+    return rr.Points2D(np.array([c["click"] for c in clicked], np.float32).reshape(-1, 2), radii=3.0,
+                       labels=[f"click of {c['id']}" for c in clicked], colors=(255, 210, 0))
 
 
 def write(path: Path, matched, model, tracks, records: list[dict], proposals: dict | None = None,
@@ -132,6 +145,7 @@ def write(path: Path, matched, model, tracks, records: list[dict], proposals: di
             stream.log("query/boxes", _boxes(ids))
             if proposals is not None:
                 stream.log("query/candidates", _candidates_at(candidates.get(rec["frame"], [])))
+                stream.log("query/candidates/clicks", _clicks_at(candidates.get(rec["frame"], [])))
             for oid, obj in rec["objects"].items():
                 for k, mask in enumerate(obj.get("warped", [])):
                     warped = rr.SegmentationImage(mask.astype(np.uint8) * oid, opacity=0.3)
