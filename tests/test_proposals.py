@@ -45,6 +45,18 @@ def test_regions_of_a_change_map_are_boxes_with_their_mean_probability():
     assert box_iou(box, (40.0, 10.0, 80.0, 30.0)) == 1 / 3
 
 
+def test_marks_a_thin_gap_apart_are_one_region_and_its_box_holds_both():
+    prob = np.zeros((100, 200), np.float32)
+    prob[10:30, 20:60] = 0.9  # a striped object's two bands, VSCDNet missing the stripe between (4 px)
+    prob[34:50, 20:60] = 0.9
+    prob[10:50, 100:140] = 0.9  # another object 40 px away
+    assert len(regions(prob, 0.5, 0.01)) == 3
+    joined, other = regions(prob, 0.5, 0.01, close=6)
+    assert joined[0] == (20.0, 10.0, 60.0, 50.0) and joined[3].sum() == 1440 and not joined[3][30:34].any()
+    assert other[0] == (100.0, 10.0, 140.0, 50.0)
+    assert round(confs["vscdnet"]["close_gap"] * 240) == 7  # 320 × 240 maps: gaps below 7 px are closed
+
+
 def _maps_and_frames() -> tuple[ChangeMaps, FrameSet]:
     """Appeared-run maps on source keyframes 0, 10, 20 (200 × 100 px) and working frames at half size taken
     every 2nd source frame: a keyframe's working frame is source frame 10 -> working frame 5."""

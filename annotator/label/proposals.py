@@ -10,21 +10,21 @@ roles.
 * **appeared**: VSCDNet with the reference as reference and the query as query marks, on query
   keyframes, what the reference does not hold (cross-view).
 
-Each keyframe's mask (the model's calibrated threshold, regions ≥ ``min_area`` of the frame) gives one
-candidate box per region — per object where the segmenter finds several objects in one region
-(:func:`separate`: VSCDNet's blobs run neighbouring changed objects together). Candidates on neighbouring
-keyframes of one recording are the same object when the feature motion between the two frames carries one
-box onto the other (box IoU ≥ ``link_iou``; the carried box cut by the frame's border, as the region
-there is). A group is **confirmed** when it is seen on ≥ ``confirm_frames`` keyframes (fewer on a
-recording with fewer keyframes than ``keyframes``: :func:`needed`) or once with a mean probability ≥
-``confirm_score``; it becomes an object prompted on every keyframe it was seen on — by the region's box,
-or by a click at the region's deepest point where that box prompts only a part of an object
-(:func:`click_parts`) — and is propagated like a person's prompt. A propagated object is then checked
-against the evidence once more (:func:`keyframe_evidence`): where VSCDNet marks its mask (mean
-probability inside ≥ ``min_evidence``) on fewer than half of its keyframes, the segmenter has taken an
-unchanged thing — a wall a false alarm touched, an unchanged object next to a loose box — and it is
-rejected. The other groups are kept as rejected candidates for the reviewer. Proposed objects are
-numbered from ``first_id`` (128).
+Each keyframe's mask (the model's calibrated threshold, regions ≥ ``min_area`` of the frame, marks less
+than ``close_gap`` of its shorter side apart joined) gives one candidate box per region — per object where the
+segmenter finds several objects in one region (:func:`separate`: VSCDNet's blobs run neighbouring changed
+objects together). Candidates on neighbouring keyframes of one recording are the same object when the
+feature motion between the two frames carries one box onto the other (box IoU ≥ ``link_iou``; the carried
+box cut by the frame's border, as the region there is). A group is **confirmed** when it is seen on ≥
+``confirm_frames`` keyframes (fewer on a recording with fewer keyframes than ``keyframes``:
+:func:`needed`) or once with a mean probability ≥ ``confirm_score``; it becomes an object prompted on
+every keyframe it was seen on — by the region's box, or by a click at the region's deepest point where
+that box prompts only a part of an object (:func:`click_parts`) — and is propagated like a person's
+prompt. A propagated object is then checked against the evidence once more (:func:`keyframe_evidence`):
+where VSCDNet marks its mask (mean probability inside ≥ ``min_evidence``) on fewer than half of its
+keyframes, the segmenter has taken an unchanged thing — a wall a false alarm touched, an unchanged object
+next to a loose box — and it is rejected. The other groups are kept as rejected candidates for the
+reviewer. Proposed objects are numbered from ``first_id`` (128).
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ if TYPE_CHECKING:
 confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "link_iou": 0.3, "link_gap": 2,
                      "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "min_evidence": 0.5, "split_seeds": 4,
                      "split_gap": 0.25, "split_inside": 0.7, "merge_iou": 0.5, "first_id": 128, "max_objects": 128,
-                     "clicked": ["appeared"], "part_held": 0.8, "part_grown": [1.1, 6.0]}}
+                     "clicked": ["appeared"], "part_held": 0.8, "part_grown": [1.1, 6.0],
+                     "close_gap": 0.03}}
 # confirm_frames 3, chosen on validation pairs (seeds 4 000 000…, VSCDNet's validation split): against 2, object
 # precision 0.670 -> 0.773 at the same recall 0.733, frame F1 0.818 -> 0.836 (4: 0.692 recall; 5: F1 0.802).
 # split_*: set before measuring, not tuned; the split raised object recall on every set (validation 0.80 -> 0.87,
@@ -72,6 +73,9 @@ confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "li
 # part (part_held 0.8, part_grown 1.1; 0.9 and 1.2: 0.822 / 0.824 / 0.733) 0.830 / 0.824 / 0.732. The same rule
 # for disappeared regions too: per region +0.005 to +0.017, but in the labels test seed 0 object recall
 # 0.896 -> 0.863, and on validation the same objects with false alarms on empty frames 0.086 -> 0.12.
+# close_gap: marks closer than 3 % of the map's shorter side (7 px at 320 × 240) are one region — VSCDNet leaves out
+# a stripe of an object whose colour the reference shows there, and the two halves were two partial objects. Set
+# before measuring; validation object recall 0.853 -> 0.886, precision 0.851 -> 0.885; test seed 0 unchanged.
 # part_grown's bound 6: on those regions (seed 0, validation, hard) every true object whose click mask grew ≤ 5.8 ×
 # the box's got the better mask from the click, none of the three above 8 did; of false alarms' regions half grow
 # more than 6 × (a wall, the table): tracked, such masks made the labelling 1.8 × slower (bench 129 s -> 232 s).
@@ -170,17 +174,23 @@ def deepest(pixels: np.ndarray) -> tuple[float, float]:
     return float(xs[k]), float(ys[k])
 
 
-def regions(prob: np.ndarray, threshold: float, min_area: float) -> list[tuple[tuple, float, float, np.ndarray]]:
+def regions(prob: np.ndarray, threshold: float, min_area: float,
+            close: int = 0) -> list[tuple[tuple, float, float, np.ndarray]]:
     """(box, area share, mean probability, pixels) of every region of ``prob >= threshold`` of at least
-    ``min_area``."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((prob >= threshold).astype(np.uint8), connectivity=8)
+    ``min_area``; marked pixels less than ``close`` px apart belong to one region."""
+    marked = (prob >= threshold).astype(np.uint8)
+    joined = marked
+    if close > 1:  # an odd side: an even kernel's closing shifts the mask by a pixel
+        joined = cv2.morphologyEx(marked, cv2.MORPH_CLOSE, np.ones((close | 1, close | 1), np.uint8)) | marked
+    n, labels = cv2.connectedComponents(joined, connectivity=8)
     out = []
     for i in range(1, n):
-        x, y, w, h, area = stats[i]
+        pixels = (labels == i) & marked.astype(bool)
+        area = int(pixels.sum())
         if area >= min_area * prob.size:
-            pixels = labels == i
-            out.append(((float(x), float(y), float(x + w), float(y + h)), float(area / prob.size),
-                        float(prob[pixels].mean()), pixels))
+            ys, xs = np.nonzero(pixels)
+            out.append(((float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)),
+                        float(area / prob.size), float(prob[pixels].mean()), pixels))
     return out
 
 
@@ -259,13 +269,15 @@ def candidates(conf: dict, maps: ChangeMaps) -> list[Candidate]:
         for frame in maps.frames.get(kind, []):
             prob = maps.on(kind, frame)
             against = maps.on("veto", frame) if kind == "appeared" else None
-            for box, area, score, pixels in regions(prob, maps.threshold, conf["min_area"]):
+            close = round(conf["close_gap"] * min(prob.shape))
+            for box, area, score, pixels in regions(prob, maps.threshold, conf["min_area"], close):
                 if against is None:
                     found.append(Candidate(kind, query, frame, box, area, score, pixels=pixels))
                     continue
                 veto = float(against[pixels].mean())
                 parts = [] if veto >= conf["veto"] else \
-                    regions(np.where(pixels & (against < maps.threshold), prob, 0), maps.threshold, conf["min_area"])
+                    regions(np.where(pixels & (against < maps.threshold), prob, 0), maps.threshold, conf["min_area"],
+                            close)
                 for box, area, score, part in parts or [(box, area, score, pixels)]:
                     found.append(Candidate(kind, query, frame, box, area, score, float(against[part].mean()), part))
     return found
