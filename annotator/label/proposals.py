@@ -283,6 +283,25 @@ def candidates(conf: dict, maps: ChangeMaps) -> list[Candidate]:
     return found
 
 
+class _KeyframePredictor:
+    """One unrefined segmenter predictor for candidates visited keyframe by keyframe: each keyframe's image is
+    embedded once, when the first candidate on it asks (the model loads on the first)."""
+
+    def __init__(self, segmenter: str, restrict: bool):
+        self.segmenter, self.restrict = segmenter, restrict
+        self.predictor, self.embedded = None, None
+
+    def on(self, fs: FrameSet, w: int) -> Predictor:
+        from annotator.segment.predictor import Predictor
+
+        if self.predictor is None:
+            self.predictor = Predictor(self.segmenter, restrict=self.restrict, refine=False)
+        if self.embedded != (fs.name, w):
+            self.predictor.set_image(np.ascontiguousarray(fs.image(w)))
+            self.embedded = (fs.name, w)
+        return self.predictor
+
+
 def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], segmenter: str,
              restrict: bool = True) -> list[Candidate]:
     """A region that holds several objects (VSCDNet marks two neighbouring changed objects as one blob) split
@@ -295,9 +314,7 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
     segmenter's own masks)."""
     from skimage.feature import peak_local_max
 
-    from annotator.segment.predictor import Predictor
-
-    predictor, embedded, out = None, None, []
+    keyframes, out = _KeyframePredictor(segmenter, restrict), []
     for c in found:
         fs = frames[c.recording]
         w = _keyframe_working(fs, c.frame)
@@ -311,11 +328,7 @@ def separate(conf: dict, found: list[Candidate], frames: dict[str, FrameSet], se
         if len(peaks) < 2:
             out.append(c)
             continue
-        if predictor is None:
-            predictor = Predictor(segmenter, restrict=restrict, refine=False)
-        if embedded != (c.recording, w):
-            predictor.set_image(np.ascontiguousarray(fs.image(w)))
-            embedded = (c.recording, w)
+        predictor = keyframes.on(fs, w)
         inside = cv2.dilate(region, np.ones((5, 5), np.uint8)).astype(bool)
         masks = []
         for y, x in peaks:
@@ -338,22 +351,14 @@ def click_parts(conf: dict, proposals: list[Proposal], frames: dict[str, FrameSe
     (appeared) whose region's box prompts only a part of an object (:func:`_click_on_whole`): a cross-view
     comparison marks only the part of an object whose colour differs from what the reference shows there
     (the top of a brown box on a brown shelf). A split region's candidate (boxed by its own mask) stays."""
-    from annotator.segment.predictor import Predictor
-
     todo = sorted(((c.recording, c.frame, c) for p in proposals if p.confirmed and p.kind in conf["clicked"]
                    for c in p.sightings if c.pixels is not None), key=lambda t: t[:2])
-    predictor, embedded = None, None
+    keyframes = _KeyframePredictor(segmenter, restrict)
     for rec, frame, c in todo:
         fs = frames[rec]
         w = _keyframe_working(fs, frame)
-        if w is None:
-            continue
-        if predictor is None:
-            predictor = Predictor(segmenter, restrict=restrict, refine=False)
-        if embedded != (rec, w):
-            predictor.set_image(np.ascontiguousarray(fs.image(w)))
-            embedded = (rec, w)
-        c.point = _click_on_whole(conf, predictor, fs, w, c)
+        if w is not None:
+            c.point = _click_on_whole(conf, keyframes.on(fs, w), fs, w, c)
 
 
 def _click_on_whole(conf: dict, predictor: Predictor, fs: FrameSet, w: int,

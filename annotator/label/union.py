@@ -136,6 +136,10 @@ class _Disappeared:
                       "flags": flags, "warped": warped}
 
 
+def _usable(w: ObjectWarp | None) -> bool:
+    return w is not None and w.reliable and w.mask is not None
+
+
 def agreeing_warps(conf: dict, chosen: list[ObjectWarp], every: list[dict[str, ObjectWarp]]) -> list[ObjectWarp]:
     """``auto``'s warps, unless its sources disagree (mean IoU < ``agree_iou``): then the per-source mode
     whose warps from the sources agree best, where it agrees better by ``switch_gain``. A right warp from
@@ -148,19 +152,16 @@ def agreeing_warps(conf: dict, chosen: list[ObjectWarp], every: list[dict[str, O
     agreement = consensus(masks)[1]
     if agreement >= conf["agree_iou"]:
         return chosen
-    def usable(w: ObjectWarp | None) -> bool:
-        return w is not None and w.reliable and w.mask is not None
-
     best, best_agreement = None, agreement + conf["switch_gain"]
     for mode in PER_SOURCE_MODES:
-        options = [w[mode].mask for w in every if usable(w.get(mode))]
+        options = [w[mode].mask for w in every if _usable(w.get(mode))]
         value = consensus(options)[1] if len(options) >= len(masks) else 0.0
         if value >= best_agreement:
             best, best_agreement = mode, value
     if best is None:
         return chosen
     return [ObjectWarp("auto", o.mask, True, f"{best}: its warps agree best ({best_agreement:.2f} against "
-                                             f"{agreement:.2f}); {o.reason}") if usable(o)
+                                             f"{agreement:.2f}); {o.reason}") if _usable(o)
             else ObjectWarp("auto", None, False, f"{best}: not reliable here") for o in (w.get(best) for w in every)]
 
 

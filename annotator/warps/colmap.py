@@ -236,6 +236,15 @@ def correspondences(model: Model3D, descriptors: np.ndarray,
     return np.concatenate(kp_ids), np.concatenate(pt_ids)
 
 
+def pinhole_camera(camera: PinholeCamera):
+    """The pycolmap PINHOLE camera of ``camera`` (COLMAP's pixel convention)."""
+    import pycolmap
+
+    cx, cy = opencv_to_colmap_pixels([camera.cx, camera.cy])
+    return pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height,
+                           params=[camera.fx, camera.fy, cx, cy])
+
+
 def absolute_pose(camera, keypoints: np.ndarray, points: np.ndarray,
                   min_inliers: int) -> tuple[np.ndarray, np.ndarray] | None:
     """A frame's cam_from_world (4 × 4) from its keypoints (OpenCV pixels) and their 3-D points — RANSAC PnP,

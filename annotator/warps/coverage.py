@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from annotator.errors import CACHE_ERRORS
-from annotator.geometry import PinholeCamera, opencv_to_colmap_pixels, project
+from annotator.geometry import project
 from annotator.ingest import keyframes_within
 from annotator.io.atomic import atomic_file
 from annotator.matching import chain
@@ -146,7 +146,7 @@ def _register(conf: dict, model: Model3D, keyframes: list[int], features: Featur
     if not known:
         return {}
     database = np.stack([retrieval.descriptors[rec][f] for rec, f in known])
-    cam = _colmap_camera(model.camera)
+    cam = colmap.pinhole_camera(model.camera)
     poses = {}
     for i in keyframes:
         nearest = [known[k] for k in np.argsort(-(database @ descriptors[i]))[:conf["top_k"]]]
@@ -156,11 +156,3 @@ def _register(conf: dict, model: Model3D, keyframes: list[int], features: Featur
         if found is not None:
             poses[i] = found[0]
     return poses
-
-
-def _colmap_camera(camera: PinholeCamera):
-    import pycolmap
-
-    cx, cy = opencv_to_colmap_pixels([camera.cx, camera.cy])
-    return pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height,
-                           params=[camera.fx, camera.fy, cx, cy])
