@@ -171,3 +171,27 @@ def test_depth_maps_are_metric_and_consistent_with_the_scene(clean_pair):
         ray_d, _ = raycast(scene.camera, scene.poses[rec][0], scene.room.solids(rec))
         # stored in millimetres
         assert np.max(np.abs(d - ray_d)) <= 0.0005 + 1e-9
+
+
+def test_reference_shows_a_place_in_front_of_its_surfaces_and_not_one_behind_a_wall(clean_pair):
+    """An appeared object's place counts as shown by the reference where some reference frame sees its centre
+    unoccluded: halfway to the farthest surface of a reference frame it is, beyond that surface (outside the
+    room, behind its wall for every camera) it is not; a disappeared object is in the reference."""
+    from annotator.geometry import camera_centre
+    from annotator.synth.groundtruth import reference_shows
+
+    meta = load_meta(clean_pair)
+    cams = json.loads((clean_pair / "gt" / "cameras.json").read_text())
+    pose = np.array(cams["reference"][0])
+    depth = _depth(clean_pair, "reference", 0)
+    far = backproject_depth(PinholeCamera.from_dict(cams["camera"]), pose, depth)[
+        np.unravel_index(np.argmax(depth), depth.shape)]
+    eye = camera_centre(pose)
+    places = {"halfway": eye + 0.5 * (far - eye), "beyond": eye + 1.5 * (far - eye)}
+    objects = [o for o in meta["objects"] if o["change"] == "disappeared"]
+    assert objects, "the pair must hold a disappeared object"
+    objects += [{"id": 900 + n, "change": "appeared", "box_min": (p - 0.01).tolist(), "box_max": (p + 0.01).tolist()}
+                for n, p in enumerate(places.values())]
+    shown = reference_shows(clean_pair, dict(meta, objects=objects))
+    assert shown[900] and not shown[901]
+    assert all(shown[o["id"]] for o in objects[:-2])

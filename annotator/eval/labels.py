@@ -5,7 +5,9 @@ ground truth.
 changed object on the single frame where it is largest (appeared: a query frame; disappeared: an
 auxiliary frame). Nothing else of the ground truth reaches the run. Figures: the paper's
 frame-wise F1, split into appeared / disappeared; object-level recall (an object is found when
-its label overlaps its exact mask with IoU >= 0.5 over the frames where it is visible);
+its label overlaps its exact mask with IoU >= 0.5 over the frames where it is visible), also over
+the objects whose place the reference shows (an appeared object no reference frame looks at cannot be
+told from the videos: the proposals reject it, and a person could not call it either);
 and propagation IoU (the tracks against the exact masks of their recording)."""
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from annotator.io.labels import LabelSet
 from annotator.io.pairs import read_meta
 from annotator.label.prompts import FramePrompt, ObjectPrompt, Prompts, dump
 from annotator.metrics import iou
-from annotator.synth.groundtruth import instance_map
+from annotator.synth.groundtruth import instance_map, reference_shows
 
 FOUND_IOU = 0.5
 
@@ -73,16 +75,20 @@ def score_pair(pair: Path, labels_dir: Path, tracks) -> dict:
                 both[(g, p)] = both.get((g, p), 0) + n
     pairs_iou = {(g, p): n / (area_truth[g] + area_pred[p] - n) for (g, p), n in both.items() if g in kinds}
     objects, precision = object_match(pairs_iou, {g for g in kinds if g in area_truth}, set(area_pred) - {0})
-    found = [v >= FOUND_IOU for v in objects.values() if v is not None]
+    found = {g: v >= FOUND_IOU for g, v in objects.items() if v is not None}
+    shown = reference_shows(pair, meta)
+    found_shown = [ok for g, ok in found.items() if shown[g]]
     propagation = [iou(mask, instance_map(pair, t.recording, f) == t.id) for t in tracks for f, mask in t.masks.items()
                    if t.source == "prompt"]  # a person's prompt carries the object's id (the oracle's)
     return {"pair": pair.name, "f1": overall["f1"], "iou": overall["iou"],
             "f1_appeared": float(np.mean(f1["appeared"])) if ids["appeared"] else None,
             "f1_disappeared": float(np.mean(f1["disappeared"])) if ids["disappeared"] else None,
-            "object_recall": float(np.mean(found)) if found else None,
+            "object_recall": float(np.mean(list(found.values()))) if found else None,
+            "object_recall_shown": float(np.mean(found_shown)) if found_shown else None,
             "object_precision": float(np.mean(list(precision.values()))) if precision else None,
             "false_alarm_rate": overall["false_alarm_rate"], "empty_frames_share": float(np.mean(empty)),
             "objects": len(kinds), "labelled_objects": len(precision),
+            "not_in_reference_view": sorted(g for g in found if not shown[g]),
             "object_iou": {str(k): v for k, v in objects.items()},
             "missed": [k for k, v in objects.items() if v is None or v < FOUND_IOU],
             "false_objects": [k for k, ok in precision.items() if not ok],
@@ -141,7 +147,8 @@ def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "
         row["frames_flagged"] = result.summary["frames_flagged"]
         row["proposals"] = result.summary["proposals"]
         rows.append(row)
-    keys = ("f1", "f1_appeared", "f1_disappeared", "object_recall", "object_precision", "false_alarm_rate",
+    keys = ("f1", "f1_appeared", "f1_disappeared", "object_recall", "object_recall_shown", "object_precision",
+            "false_alarm_rate",
             "empty_frames_share", "propagation_iou", "prompts", "oracle_prompts")
     overall = {k: _mean([r[k] for r in rows]) for k in keys}
     return {"mode": mode, "warp": warp, "pairs": rows, "overall": overall}
@@ -157,8 +164,8 @@ def table(result: dict) -> str:
         return "  -  " if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
     cols = (("F1", "f1"), ("app.", "f1_appeared"), ("dis.", "f1_disappeared"), ("recall", "object_recall"),
-            ("prec.", "object_precision"), ("FA", "false_alarm_rate"), ("empty", "empty_frames_share"),
-            ("prop.", "propagation_iou"), ("prompts", "prompts"))
+            ("shown", "object_recall_shown"), ("prec.", "object_precision"), ("FA", "false_alarm_rate"),
+            ("empty", "empty_frames_share"), ("prop.", "propagation_iou"), ("prompts", "prompts"))
     lines = [f"{'pair':12s} " + " ".join(f"{c:>7s}" for c, _ in cols)]
     for r in result["pairs"] + [dict(result["overall"], pair="overall")]:
         lines.append(f"{r['pair']:12s} " + " ".join(f"{fmt(r[k]):>7s}" for _, k in cols))

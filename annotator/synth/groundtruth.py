@@ -1,4 +1,5 @@
-"""Ground truth for frame matching, from a generated pair's depth maps and poses.
+"""Ground truth from a generated pair's depth maps and poses: frame matching, and which changed
+objects' places the reference shows.
 
 View overlap of query frame q with target frame t: the share of q's pixels (sampled on a grid)
 whose surface point, back-projected with q's depth, lands inside frame t and is visible there
@@ -14,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from annotator.geometry import PinholeCamera, backproject_depth
+from annotator.geometry import PinholeCamera, backproject_depth, project
 
 NEIGHBOURHOOD_FRACTION = 0.8
 
@@ -58,3 +59,28 @@ def overlap_matrix(pair: Path, query_rec: str, target_rec: str, step: int = 8) -
 def neighbourhoods(overlap: np.ndarray) -> list[set[int]]:
     best = overlap.max(1, keepdims=True)
     return [set(np.flatnonzero(row >= NEIGHBOURHOOD_FRACTION * b[0]).tolist()) for row, b in zip(overlap, best)]
+
+
+def reference_shows(pair: Path, meta: dict) -> dict[int, bool]:
+    """Per changed object, whether some reference frame shows its place: a disappeared object is in the
+    reference (the generator places it where both recordings look); an appeared one's place is shown where
+    its 3-D box centre projects into a reference frame with nothing in front of it (the reference's depth
+    there at least 97 % of the centre's). Where no reference frame shows it, no comparison of the videos
+    can tell that it appeared — a person with the two videos could not either."""
+    cams = json.loads((pair / "gt" / "cameras.json").read_text())
+    camera = PinholeCamera.from_dict(cams["camera"])
+    changed = [o for o in meta["objects"] if o["change"]]
+    centres = np.array([(np.array(o["box_min"]) + np.array(o["box_max"])) / 2 for o in changed]).reshape(-1, 3)
+    shown = np.array([o["change"] == "disappeared" for o in changed])
+    for i, P in enumerate(np.array(cams["reference"])):
+        if shown.all():
+            break
+        uv, z = project(camera, P, centres)
+        x, y = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+        inside = (z > 0.05) & (x >= 0) & (x < camera.width) & (y >= 0) & (y < camera.height)
+        if not inside[~shown].any():
+            continue
+        depth = depth_map(pair, "reference", i)
+        behind = depth[np.clip(y, 0, camera.height - 1), np.clip(x, 0, camera.width - 1)]
+        shown |= inside & ((behind == 0) | (behind >= 0.97 * z))
+    return {int(o["id"]): bool(s) for o, s in zip(changed, shown)}
