@@ -20,8 +20,8 @@ from annotator.label.propagate import _predict
 from annotator.label.propagate import confs as propagate_confs
 from annotator.label.prompts import FramePrompt
 from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, candidates,
-                                        change_maps, click_parts, confs, deepest, group, keyframe_evidence, needed,
-                                        regions, separate, unmarked)
+                                        change_maps, click_parts, confs, deepest, evidence_bars, group,
+                                        keyframe_evidence, needed, regions, separate, unmarked)
 from annotator.metrics import iou
 from annotator.segment.predictor import Predictor
 from annotator.label.tracks import ObjectTrack
@@ -80,8 +80,9 @@ def test_frames_nearest_to_an_unmarked_keyframe_are_flagged_for_review():
     maps, frames = _maps_and_frames()
     track = _track(1, {w: slice(60, 90) for w in range(11)})  # right half: marked only on keyframe 10 (working 5)
     values = keyframe_evidence(track, maps, frames)
-    assert unmarked(track, values, 0.5) == {0, 1, 2, 8, 9, 10}  # 3-7 lie nearest to working frame 5
-    assert unmarked(track, {}, 0.5) == set()
+    assert unmarked(track, values, {w: 0.5 for w in values}) == {0, 1, 2, 8, 9, 10}  # 3-7 lie nearest to frame 5
+    assert unmarked(track, values, {0: 0.5, 5: 0.95, 10: 0.0}) == {0, 1, 2, 3, 4, 5, 6, 7}  # per keyframe
+    assert unmarked(track, {}, {}) == set()
 
 
 def test_evidence_is_the_change_probability_inside_the_mask_on_each_keyframe():
@@ -115,6 +116,33 @@ def test_objects_vscdnet_marks_on_fewer_than_half_their_keyframes_are_rejected_u
     assert "1 of 3 keyframes" in proposed[129].status
     assert proposed[128].evidence == 1.0 and proposed[131].evidence == 0.5
     assert abs(proposed[129].record()["evidence"] - 1 / 3) < 1e-3
+
+
+def test_a_keyframe_prompted_by_a_click_on_a_part_needs_less_of_the_whole_mask_marked(tmp_path):
+    """The click was chosen because VSCDNet marks only a part of the object: on that keyframe the whole object's
+    mask is judged against ``clicked_evidence``, elsewhere against ``min_evidence``."""
+    conf = confs["vscdnet"]
+    maps, frames = _maps_and_frames()
+    # masks on columns 44-60 of the working frame: 6 of 16 columns on the changed half, a mean of 0.375 on
+    # keyframes 0 and 20 (between the two bars); columns 47-60: 3 of 13, 0.23 (below both)
+    assert 0.23 < conf["clicked_evidence"] < 0.375 < conf["min_evidence"]
+    verdicts = {}
+    for columns, clicked in ((slice(44, 60), True), (slice(44, 60), False), (slice(47, 60), True)):
+        sightings = [Candidate("appeared", "query", f, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95,
+                               point=(50.0, 20.0) if clicked else None) for f in (0, 20)]
+        p = Proposal("appeared", "query", [0, 20], sightings[0], 0.95, True, 128, "confirmed", sightings)
+        source = ProposalSource(conf, {}, Prompts(), "bundled", {}, {}, tmp_path)
+        source.proposals = [p]
+        kept = source._merged([_track(128, {0: columns, 10: columns})], {128: p}, {"query": frames}, maps)
+        verdicts[columns.start, clicked] = p.status, p.evidence, kept[0].unmarked if kept else None
+    assert verdicts[44, True] == ("confirmed", 1.0, set())  # kept, and no frame flagged
+    for case in ((44, False), (47, True)):  # judged against min_evidence; below both bars
+        status, evidence, _ = verdicts[case]
+        assert status.startswith("rejected: mostly unchanged") and evidence == 0.0
+    p = Proposal("appeared", "query", [0], Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95,
+                                                     point=(1.0, 1.0)), 0.95, True, 128)
+    p.sightings = [p.best]
+    assert evidence_bars(conf, p, frames, {0: 0.4, 5: 0.9}) == {0: conf["clicked_evidence"], 5: conf["min_evidence"]}
 
 
 class _Keypoints:

@@ -21,9 +21,10 @@ box cut by the frame's border, as the region there is). A group is **confirmed**
 every keyframe it was seen on — by the region's box, or by a click at the region's deepest point where
 that box prompts only a part of an object (:func:`click_parts`) — and is propagated like a person's
 prompt. A propagated object is then checked against the evidence once more (:func:`keyframe_evidence`):
-where VSCDNet marks its mask (mean probability inside ≥ ``min_evidence``) on fewer than half of its
-keyframes, the segmenter has taken an unchanged thing — a wall a false alarm touched, an unchanged object
-next to a loose box — and it is rejected. The other groups are kept as rejected candidates for the
+where VSCDNet marks its mask (mean probability inside ≥ ``min_evidence``; ≥ ``clicked_evidence`` on a
+keyframe prompted by a click on a part: :func:`evidence_bars`) on fewer than half of its keyframes, the
+segmenter has taken an unchanged thing — a wall a false alarm touched, an unchanged object next to a loose
+box — and it is rejected. The other groups are kept as rejected candidates for the
 reviewer. Proposed objects are numbered from ``first_id`` (128).
 """
 
@@ -56,7 +57,7 @@ confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "li
                      "confirm_frames": 3, "confirm_score": 0.9, "veto": 0.5, "min_evidence": 0.5, "split_seeds": 4,
                      "split_gap": 0.25, "split_inside": 0.7, "merge_iou": 0.5, "first_id": 128, "max_objects": 128,
                      "clicked": ["appeared"], "part_held": 0.8, "part_grown": [1.1, 6.0],
-                     "close_gap": 0.03}}
+                     "close_gap": 0.03, "clicked_evidence": 0.25}}
 # confirm_frames 3, chosen on validation pairs (seeds 4 000 000…, VSCDNet's validation split): against 2, object
 # precision 0.670 -> 0.773 at the same recall 0.733, frame F1 0.818 -> 0.836 (4: 0.692 recall; 5: F1 0.802).
 # split_*: set before measuring, not tuned; the split raised object recall on every set (validation 0.80 -> 0.87,
@@ -76,6 +77,11 @@ confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "li
 # close_gap: marks closer than 3 % of the map's shorter side (7 px at 320 × 240) are one region — VSCDNet leaves out
 # a stripe of an object whose colour the reference shows there, and the two halves were two partial objects. Set
 # before measuring; validation object recall 0.853 -> 0.886, precision 0.851 -> 0.885; test seed 0 unchanged.
+# clicked_evidence 0.25 (min_evidence / 2): on a keyframe prompted by a click on a part, VSCDNet marks by design only
+# that part of the object's mask (the click grows the box's mask 1.1-6 ×), and true cylinders and camouflaged boxes
+# were rejected as "mostly unchanged". Chosen on validation (seeds 4 000 000…): the clicked keyframes of the true
+# object so rejected had 0.33-0.52, those of invented ones 0.15-0.20 (any bar in (0.20, 0.33] separates them); recall
+# 0.886 -> 0.914, precision 0.885 -> 0.890. Then test seed 0: recall 0.896 -> 0.930, precision 0.926 -> 0.930.
 # part_grown's bound 6: on those regions (seed 0, validation, hard) every true object whose click mask grew ≤ 5.8 ×
 # the box's got the better mask from the click, none of the three above 8 did; of false alarms' regions half grow
 # more than 6 × (a wall, the table): tracked, such masks made the labelling 1.8 × slower (bench 129 s -> 232 s).
@@ -401,13 +407,24 @@ def keyframe_evidence(track: ObjectTrack, maps: ChangeMaps, frames: FrameSet) ->
     return values
 
 
-def unmarked(track: ObjectTrack, values: dict[int, float], min_evidence: float) -> set[int]:
-    """The track's working frames whose nearest evidence keyframe VSCDNet does not mark (< ``min_evidence``):
-    flagged for the reviewer (propagation may have carried the track onto something unchanged)."""
+def evidence_bars(conf: dict, p: Proposal, frames: FrameSet, values: dict[int, float]) -> dict[int, float]:
+    """Per evidence keyframe (working frame) the mean change probability VSCDNet must reach inside the track's
+    mask: ``min_evidence``, or ``clicked_evidence`` on a keyframe the object was prompted on by a click
+    (:func:`click_parts`): that click was chosen because VSCDNet marks only a part of the object there, so the
+    whole object's mask holds, by design, more than VSCDNet marks."""
+    clicked = {working_frame(frames, c.frame) for c in p.sightings if c.point}
+    return {w: conf["clicked_evidence"] if w in clicked else conf["min_evidence"] for w in values}
+
+
+def unmarked(track: ObjectTrack, values: dict[int, float], bars: dict[int, float]) -> set[int]:
+    """The track's working frames whose nearest evidence keyframe VSCDNet does not mark (below its bar,
+    :func:`evidence_bars`): flagged for the reviewer (propagation may have carried the track onto something
+    unchanged)."""
     if not values:
         return set()
     keys = np.array(sorted(values))
-    return {f for f in track.masks if values[int(keys[np.abs(keys - f).argmin()])] < min_evidence}
+    nearest = {f: int(keys[np.abs(keys - f).argmin()]) for f in track.masks}
+    return {f for f, k in nearest.items() if values[k] < bars[k]}
 
 
 def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str, FrameSet],
@@ -560,7 +577,8 @@ class ProposalSource(MaskSource):
         for t in sorted(kept, key=lambda t: t.id):
             p = proposed[t.id]
             values = keyframe_evidence(t, maps, frames[t.recording])
-            marked = [v >= self.conf["min_evidence"] for v in values.values()]
+            bars = evidence_bars(self.conf, p, frames[t.recording], values)
+            marked = [v >= bars[w] for w, v in values.items()]
             p.evidence = float(np.mean(marked)) if marked else None
             if "corrected" in p.status:
                 out.append(t)
@@ -571,7 +589,7 @@ class ProposalSource(MaskSource):
                 continue
             if why is not None:
                 p.status = f"confirmed, kept by the prompts file (else rejected: {why})"
-            t.unmarked = unmarked(t, values, self.conf["min_evidence"])
+            t.unmarked = unmarked(t, values, bars)
             out.append(t)
         return out
 
