@@ -80,9 +80,10 @@ def test_frames_nearest_to_an_unmarked_keyframe_are_flagged_for_review():
     maps, frames = _maps_and_frames()
     track = _track(1, {w: slice(60, 90) for w in range(11)})  # right half: marked only on keyframe 10 (working 5)
     values = keyframe_evidence(track, maps, frames)
-    assert unmarked(track, values, {w: 0.5 for w in values}) == {0, 1, 2, 8, 9, 10}  # 3-7 lie nearest to frame 5
-    assert unmarked(track, values, {0: 0.5, 5: 0.95, 10: 0.0}) == {0, 1, 2, 3, 4, 5, 6, 7}  # per keyframe
-    assert unmarked(track, {}, {}) == set()
+    assert unmarked(track, {w: v >= 0.5 for w, v in values.items()}) == {0, 1, 2, 8, 9, 10}  # 3-7: nearest to 5
+    bars = {0: 0.5, 5: 0.95, 10: 0.0}  # per keyframe
+    assert unmarked(track, {w: v >= bars[w] for w, v in values.items()}) == {0, 1, 2, 3, 4, 5, 6, 7}
+    assert unmarked(track, {}) == set()
 
 
 def test_evidence_is_the_change_probability_inside_the_mask_on_each_keyframe():

@@ -148,8 +148,7 @@ def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "
         row["proposals"] = result.summary["proposals"]
         rows.append(row)
     keys = ("f1", "f1_appeared", "f1_disappeared", "object_recall", "object_recall_shown", "object_precision",
-            "false_alarm_rate",
-            "empty_frames_share", "propagation_iou", "prompts", "oracle_prompts")
+            "false_alarm_rate", "empty_frames_share", "propagation_iou", "prompts", "oracle_prompts")
     overall = {k: _mean([r[k] for r in rows]) for k in keys}
     return {"mode": mode, "warp": warp, "pairs": rows, "overall": overall}
 

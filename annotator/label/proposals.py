@@ -416,15 +416,14 @@ def evidence_bars(conf: dict, p: Proposal, frames: FrameSet, values: dict[int, f
     return {w: conf["clicked_evidence"] if w in clicked else conf["min_evidence"] for w in values}
 
 
-def unmarked(track: ObjectTrack, values: dict[int, float], bars: dict[int, float]) -> set[int]:
-    """The track's working frames whose nearest evidence keyframe VSCDNet does not mark (below its bar,
-    :func:`evidence_bars`): flagged for the reviewer (propagation may have carried the track onto something
-    unchanged)."""
-    if not values:
+def unmarked(track: ObjectTrack, marked: dict[int, bool]) -> set[int]:
+    """The track's working frames whose nearest evidence keyframe VSCDNet does not mark (``marked``: per
+    keyframe, its value at or above its bar, :func:`evidence_bars`): flagged for the reviewer (propagation may
+    have carried the track onto something unchanged)."""
+    if not marked:
         return set()
-    keys = np.array(sorted(values))
-    nearest = {f: int(keys[np.abs(keys - f).argmin()]) for f in track.masks}
-    return {f for f, k in nearest.items() if values[k] < bars[k]}
+    keys = np.array(sorted(marked))
+    return {f for f in track.masks if not marked[int(keys[np.abs(keys - f).argmin()])]}
 
 
 def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str, FrameSet],
@@ -578,8 +577,8 @@ class ProposalSource(MaskSource):
             p = proposed[t.id]
             values = keyframe_evidence(t, maps, frames[t.recording])
             bars = evidence_bars(self.conf, p, frames[t.recording], values)
-            marked = [v >= bars[w] for w, v in values.items()]
-            p.evidence = float(np.mean(marked)) if marked else None
+            marked = {w: v >= bars[w] for w, v in values.items()}
+            p.evidence = float(np.mean(list(marked.values()))) if marked else None
             if "corrected" in p.status:
                 out.append(t)
                 continue
@@ -589,16 +588,16 @@ class ProposalSource(MaskSource):
                 continue
             if why is not None:
                 p.status = f"confirmed, kept by the prompts file (else rejected: {why})"
-            t.unmarked = unmarked(t, values, bars)
+            t.unmarked = unmarked(t, marked)
             out.append(t)
         return out
 
-    def _rejection(self, track: ObjectTrack, p: Proposal, maps: ChangeMaps, marked: list[bool]) -> str | None:
+    def _rejection(self, track: ObjectTrack, p: Proposal, maps: ChangeMaps, marked: dict[int, bool]) -> str | None:
         """Why a tracked proposal is not an object (None: it is one)."""
         if len(p.frames) < needed(self.conf, maps, track.kind):
             return f"seen on {len(p.frames)} keyframe(s) only"
         if p.evidence is not None and p.evidence < 0.5:
-            return f"mostly unchanged (VSCDNet marks its mask on {sum(marked)} of {len(marked)} keyframes)"
+            return f"mostly unchanged (VSCDNet marks its mask on {sum(marked.values())} of {len(marked)} keyframes)"
         if track.kind == "appeared" and self._in_reference(track, p) is False:
             return "not seen in the reference (no reference view shows its place; it cannot be told from an " \
                    "unchanged object)"
