@@ -96,6 +96,7 @@ def test_sam1_box_is_two_points_labelled_2_and_3_without_padding(models):
     scale = np.array([1024 / W, int(H * 1024 / W + 0.5) / H])
     np.testing.assert_allclose(feeds["point_coords"][0], np.array([[20, 30], [100, 40], [200, 160]]) * scale, rtol=1e-6)
     np.testing.assert_array_equal(feeds["point_labels"], [[0, 2, 3]])
+    assert not p.model.box_windows and feeds["image_embeddings"].shape == (1, 256, 64, 64)  # SAM's fixed grid, whole
 
 
 def test_sam1_multimask_selection_by_predicted_iou(models):

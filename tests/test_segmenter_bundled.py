@@ -83,6 +83,7 @@ def test_the_cut_decoder_gives_the_masks_of_the_whole_graph():
 
     p = Predictor("bundled", restrict=False)  # the model's own masks, as the whole graph gives them
     assert p.model.cut
+    p.model.box_windows = False  # the whole 64² grid, as the graph is fed here
     example = Path(__file__).parent.parent / "examples" / "pair_0000" / "query.mp4"
     (_, image), = open_recording(example).frames([20])
     p.set_image(np.ascontiguousarray(image))
@@ -210,3 +211,36 @@ def test_the_shipped_model_imports_back_into_what_its_graphs_compute():
         _, my_iou, my_low = SamDecoderContract(model)(*(torch.from_numpy(v) for v in feeds.values()))
     assert np.abs(mine - emb).max() < 1e-3 and np.abs(my_low.numpy() - low).max() < 1e-3
     assert np.abs(my_iou.numpy() - iou).max() < 1e-4
+
+
+def test_a_box_is_decoded_on_its_window_with_the_masks_of_the_whole_grid():
+    """The bundled decoder takes any embedding size, so a box prompt is decoded on the box and a margin of cells
+    around it (``BOX_WINDOW_MARGIN``): inside the box (+5 %, what the predictor keeps) the mask is the whole grid's;
+    beyond the window the low-res logits are background, and they feed back as a mask prompt."""
+    from pathlib import Path
+
+    from annotator.io.recording import open_recording
+    from annotator.metrics import iou
+    from annotator.segment import prompt_region
+
+    p = Predictor("bundled", restrict=False)
+    assert p.model.box_windows
+    example = Path(__file__).parent.parent / "examples" / "pair_0000" / "query.mp4"
+    (_, image), = open_recording(example).frames([20])
+    p.set_image(np.ascontiguousarray(image))
+    for box in ([40, 30, 120, 110], [150, 60, 250, 200], [5, 150, 90, 235]):
+        box = np.array(box, np.float32)
+        p.model.box_windows = False
+        whole = p.predict(box=box, multimask_output=False)
+        p.model.box_windows = True
+        windowed = p.predict(box=box, multimask_output=False)
+        coords = p.model.transform.apply_coords(box.reshape(2, 2), image.shape[:2])
+        r0, r1, c0, c1 = p.model._window(coords, (64, 64))
+        assert (r1 - r0) * (c1 - c0) < 0.8 * 64 * 64  # a window, not the grid
+        agree = iou(prompt_region.restrict(windowed.masks[0], box), prompt_region.restrict(whole.masks[0], box))
+        assert agree > 0.995, (box, agree)  # the window holds the decoder's receptive field
+        outside = np.ones((256, 256), bool)
+        outside[4 * r0:4 * r1, 4 * c0:4 * c1] = False
+        assert (windowed.low_res[0][outside] < 0).all() and outside.any()
+        again = p.predict(box=box, mask_input=windowed.low_res[0], multimask_output=False)
+        assert iou(prompt_region.restrict(again.masks[0], box), prompt_region.restrict(windowed.masks[0], box)) > 0.9

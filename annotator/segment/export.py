@@ -55,8 +55,10 @@ def export(model: PromptableSegmenter, out_dir: Path) -> tuple[Path, Path]:
                           input_names=["image_embeddings", "point_coords", "point_labels", "mask_input",
                                        "has_mask_input", "orig_im_size"],
                           output_names=["masks", "iou_predictions", "low_res_masks"],
-                          dynamic_axes={"point_coords": {1: "num_points"}, "point_labels": {1: "num_points"},
-                                        "masks": {2: "height", 3: "width"}},
+                          dynamic_axes={"image_embeddings": {2: "grid_h", 3: "grid_w"},
+                                        "point_coords": {1: "num_points"}, "point_labels": {1: "num_points"},
+                                        "mask_input": {2: "mask_h", 3: "mask_w"}, "masks": {2: "height", 3: "width"},
+                                        "low_res_masks": {2: "mask_h", 3: "mask_w"}},
                           opset_version=17, dynamo=False)
     return enc, dec
 

@@ -25,6 +25,17 @@ from annotator.threads import default_workers
 
 BUNDLED_DIR = Path(__file__).parent / "bundled"
 LOW_RES = 256
+EMBED_STRIDE = 16  # encoder pixels per embedding cell (SAM v1: 1024 / 64)
+# A decoder that takes any embedding size (the bundled one: convolutional) decodes a box prompt on the box and this
+# many cells (256 encoder px) around it: its receptive field is ~15 cells, so within the box the mask is the whole
+# grid's — on 71 held-out objects (seeds 0-2, masks cut to the box as the predictor does) mask IoU 1.000 with the
+# whole grid's, lowest 1.000 (8 cells: 0.996, lowest 0.95). Only the predicted IoU moves, by 0.010 on average (its
+# pooling sees the window, as in training on 384-px crops). `annotate eval segmenter`: box IoU 0.961 (default,
+# seeds 0-5), 0.913 (hard), real ObChange masks 0.901 (lowest 0.783), each as on the whole grid. A typical object's
+# window is a third of the grid (1421 of 4096 cells). `annotate bench pair --proposals`: 8 cells gave 146.0 s against
+# 151.1 s, but moved masks enough to flip an object at the found-bar (test seed 0 recall 0.930 -> 0.896).
+BOX_WINDOW_MARGIN = 16
+OUTSIDE_WINDOW_LOGIT = -32.0  # the low-res logits beyond the decoded window: background
 
 
 @dataclass
@@ -162,6 +173,11 @@ class Sam1Onnx(OnnxSegmenter):
             raise InputError(f"{encoder_path}: encoder input '{self.encoder_input}' must be float32 [1,3,1024,1024] "
                              f"or [H,W,3] (--use-preprocess); found {dtype} {list(shape)}")
         self.preprocess_in_graph = len(shape) == 3
+        # A decoder that takes any embedding size (the bundled one, convolutional) runs on the window around a box;
+        # SAM's own decoders fix the 64² grid.
+        dec_ins, _ = _signature(decoder)
+        self.box_windows = not any(isinstance(d, int) for name in ("image_embeddings", "mask_input")
+                                   for d in dec_ins[name][1][2:])
 
     def embed(self, image):
         h, w = image.shape[:2]
@@ -170,30 +186,47 @@ class Sam1Onnx(OnnxSegmenter):
         (emb,) = self.encoder.run(["image_embeddings"], {self.encoder_input: x})
         return Embedding({"image_embeddings": emb.astype(np.float32)}, (h, w))
 
+    def _window(self, box: np.ndarray | None, grid: tuple[int, int]) -> tuple[int, int, int, int]:
+        """The embedding cells (row0, row1, col0, col1) the decoder runs on: a box prompt's box (encoder pixels)
+        and ``BOX_WINDOW_MARGIN`` cells around it where the decoder takes windows, else the whole grid."""
+        if box is None or not self.box_windows:
+            return 0, grid[0], 0, grid[1]
+        (x0, y0), (x1, y1) = box
+        m = BOX_WINDOW_MARGIN
+        return (max(0, int(y0 // EMBED_STRIDE) - m), min(grid[0], int(-(-y1 // EMBED_STRIDE)) + m),
+                max(0, int(x0 // EMBED_STRIDE) - m), min(grid[1], int(-(-x1 // EMBED_STRIDE)) + m))
+
     def decode(self, embedding, prompts, multimask):
         out = []
+        emb = embedding.tensors["image_embeddings"]
+        fine = LOW_RES // (self.transform.target // EMBED_STRIDE)  # low-res cells per embedding cell (4)
         for p in prompts:
             pts, lab = p.sam_points()
             if p.box is None:  # no box: SAM expects one padding point
                 pts = np.concatenate([pts, np.zeros((1, 2), np.float32)])
                 lab = np.concatenate([lab, [-1.0]]).astype(np.float32)
             coords = self.transform.apply_coords(pts, embedding.original_size)
+            r0, r1, c0, c1 = self._window(None if p.box is None else coords[-2:], emb.shape[2:])
+            coords = coords - np.array([c0, r0], np.float32) * EMBED_STRIDE  # in the window
             has_mask = p.mask_input is not None
+            mask_input = (np.asarray(p.mask_input, np.float32).reshape(1, 1, LOW_RES, LOW_RES) if has_mask
+                          else np.zeros((1, 1, LOW_RES, LOW_RES), np.float32))
+            window = np.s_[fine * r0:fine * r1, fine * c0:fine * c1]
             feeds = {
-                "image_embeddings": embedding.tensors["image_embeddings"],
+                "image_embeddings": np.ascontiguousarray(emb[:, :, r0:r1, c0:c1]),
                 "point_coords": coords[None].astype(np.float32),
                 "point_labels": lab[None].astype(np.float32),
-                "mask_input": (np.asarray(p.mask_input, np.float32).reshape(1, 1, LOW_RES, LOW_RES) if has_mask
-                               else np.zeros((1, 1, LOW_RES, LOW_RES), np.float32)),
+                "mask_input": np.ascontiguousarray(mask_input[(..., *window)]),
                 "has_mask_input": np.array([1.0 if has_mask else 0.0], np.float32),
             }
             if not self.cut:
                 feeds["orig_im_size"] = np.array(embedding.original_size, np.float32)
             iou, low = self.decoder.run(["iou_predictions", "low_res_masks"], feeds)
             sel = slice(1, 4) if (multimask and low.shape[1] == 4) else slice(0, 1)
-            low = low[0, sel].astype(np.float32)
-            masks = self.transform.postprocess_masks(low, embedding.original_size) > 0
-            out.append(Prediction(masks, iou[0, sel].astype(np.float32), low))
+            logits = np.full((low[0, sel].shape[0], LOW_RES, LOW_RES), OUTSIDE_WINDOW_LOGIT, np.float32)
+            logits[(..., *window)] = low[0, sel]
+            masks = self.transform.postprocess_masks(logits, embedding.original_size) > 0
+            out.append(Prediction(masks, iou[0, sel].astype(np.float32), logits))
         return out
 
 
