@@ -24,6 +24,12 @@ def _pool(workers: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(workers, thread_name_prefix="annotator")
 
 
+def background() -> ThreadPoolExecutor:
+    """One worker thread for OpenCV work that overlaps the caller's (e.g. onnxruntime's) instead of waiting
+    for it."""
+    return _pool(1)
+
+
 def thread_map(fn: Callable, items: Iterable, workers: int | None = None) -> Iterator:
     """``map(fn, items)`` on ``workers`` threads, results in order. At most two items per worker are
     in flight (a generator of decoded frames is never read far ahead), and OpenCV runs one thread per

@@ -26,6 +26,7 @@ from annotator.matching.features import FeatureSet
 from annotator.segment import prompt_region
 from annotator.segment.predictor import Predictor
 from annotator.segment.prompt_region import grow
+from annotator.threads import background
 
 confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
                      "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
@@ -157,9 +158,20 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
                 kept[f] = predictor.embedding
         embedded["frame"] = f
 
-    def finish(f: int, mask: np.ndarray, prompt: FramePrompt) -> np.ndarray:
-        refine = conf["refine_masks"] and conf["restrict_masks"]  # raw masks are raw, as in the predictor
-        return _refined(image(f), mask, prompt) if refine else mask
+    worker, refining = background(), {}  # (object, frame) -> the future of its refined mask
+
+    def finish(track: ObjectTrack, f: int, mask: np.ndarray, prompt: FramePrompt) -> None:
+        """Keeps ``mask`` as the track's on ``f``: refined on the worker thread (OpenCV's GrabCut releases the
+        GIL) while the sweep goes on to the next frame's embedding; ``refined_mask`` waits for it."""
+        track.masks[f] = mask  # (its place in the track's order; replaced by the refined mask)
+        if conf["refine_masks"] and conf["restrict_masks"]:  # raw masks are raw, as in the predictor
+            refining[(track.id, f)] = worker.submit(_refined, image(f), mask, prompt)
+
+    def refined_mask(track: ObjectTrack, f: int) -> np.ndarray:
+        """The track's (refined) mask on ``f``."""
+        if (track.id, f) in refining:
+            track.masks[f] = refining.pop((track.id, f)).result()
+        return track.masks[f]
 
     def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
         """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded)."""
@@ -172,18 +184,19 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         embed(f)
         prompt = FramePrompt(f, moved)
         mask, score = _predict(predictor, prompt)
-        before = track.masks[prev].sum()
+        before = refined_mask(track, prev).sum()
         why = ("the predicted IoU collapsed" if score < conf["min_iou"] else "the mask vanished" if not mask.any()
                else "the mask jumped in size" if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1)
                <= conf["max_area_change"] else "")
         if not why:
-            change = cv2.compareHist(appearance(image(prev), track.masks[prev]), appearance(image(f), mask),
+            change = cv2.compareHist(appearance(image(prev), refined_mask(track, prev)), appearance(image(f), mask),
                                      cv2.HISTCMP_BHATTACHARYYA)
             why = "its appearance changed (another object?)" if change > conf["max_appearance_change"] else ""
         if why:
             track.stops.append(f"frame {frames.source_indices[f]}: {why} (predicted IoU {score:.2f})")
             return None
-        track.masks[f], track.scores[f] = finish(f, mask, prompt), score
+        finish(track, f, mask, prompt)
+        track.scores[f] = score
         return box_of(mask)
 
     n = len(frames)
@@ -195,7 +208,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             if f in prompts[oid]:
                 embed(f)
                 mask, track.scores[f] = _predict(predictor, prompts[oid][f])
-                track.masks[f] = finish(f, mask, prompts[oid][f])
+                finish(track, f, mask, prompts[oid][f])
                 state[oid] = anchors[(oid, f)] = box_of(mask)
                 if state[oid] is None:
                     track.stops.append(f"frame {frames.source_indices[f]}: the prompt gave an empty mask")
@@ -217,6 +230,8 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
                     del state[oid]
         bar.update()
     bar.close()
+    for oid, f in list(refining):
+        refined_mask(tracks[oid], f)
     return list(tracks.values())
 
 
