@@ -11,12 +11,21 @@ from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import cv2
+from threadpoolctl import threadpool_limits
 
 
 def default_workers() -> int:
     """OMP_NUM_THREADS where set (Ray sets it per task), else the machine's cores."""
     threads = os.environ.get("OMP_NUM_THREADS", "")
     return int(threads) if threads.isdigit() and int(threads) > 0 else os.cpu_count() or 1
+
+
+def blas_on_one_thread():
+    """A context (or decorator) in which numpy's BLAS (OpenBLAS) runs on one thread. Its idle threads spin for
+    a while after every matrix product (a descriptor match) and take the cores from onnxruntime's pools and
+    OpenCV's GrabCut, which run next: the segmenter's embedding took 73 ms a frame in propagation instead of
+    43; and the frames ``thread_map`` works on are the parallelism, not BLAS inside each."""
+    return threadpool_limits.wrap(limits=1, user_api="blas")
 
 
 @lru_cache(maxsize=None)

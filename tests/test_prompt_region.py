@@ -115,6 +115,24 @@ def test_thread_map_keeps_order_reads_ahead_little_and_raises():
         list(itertools.islice(thread_map(boom, range(10), workers=2), 10))
 
 
+def test_numpy_blas_runs_on_one_thread_in_a_labelling_job():
+    """The job's parallelism is its own (frames on threads, onnxruntime's pools): BLAS threads would spin between
+    products and take the cores from them."""
+    from threadpoolctl import threadpool_info
+
+    from annotator.threads import blas_on_one_thread
+
+    np.ones((64, 64)) @ np.ones((64, 64))  # BLAS loaded
+    seen = []
+
+    @blas_on_one_thread()
+    def job():
+        seen.extend(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+
+    job()
+    assert seen and set(seen) == {1}
+
+
 def test_raw_masks_are_a_different_run():
     """``annotate pair --unrestricted-masks`` (or ``--unrefined-masks``) must not reuse a default run's finished
     outputs or object caches."""

@@ -23,6 +23,7 @@ from annotator.io.recording import fingerprint, open_recording
 from annotator.label import prompts as prompts_file
 from annotator.label import proposals, propagate, review, union
 from annotator.label.tracks import MaskSource
+from annotator.threads import blas_on_one_thread
 from annotator.matching import chain
 from annotator.warps import colmap, coverage
 
@@ -73,6 +74,7 @@ class Result:
     tracks: list  # the object tracks, for evaluation
 
 
+@blas_on_one_thread()
 def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bool = False,
          verbose: bool = False) -> Result:
     out, work = Path(out), Path(out) / "work"
