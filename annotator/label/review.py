@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from annotator.io.atomic import atomic_file
+from annotator.threads import thread_map
 
 APPEARED, DISAPPEARED = (40, 200, 90), (230, 60, 60)
 JPEG_QUALITY = 85
@@ -135,12 +136,18 @@ def write(path: Path, matched, model, tracks, records: list[dict], proposals: di
             stream.log("proposals", rr.TextDocument(_proposal_table(proposals), media_type=rr.MediaType.MARKDOWN),
                        static=True)
         candidates = _candidate_boxes(proposals, query)
-        for q, rec in enumerate(records):
+
+        def images(q: int) -> list:
+            """Query frame q and its matched frames, read and compressed on a worker thread."""
+            return [rr.Image(fs.image(i)).compress(jpeg_quality=JPEG_QUALITY) for fs, i in
+                    ((query, q), *((matched.frames[t], matched.matches[t][q].target) for t in targets))]
+
+        for (q, rec), (query_image, *target_images) in zip(enumerate(records), thread_map(images, range(len(records)))):
             stream.set_time("frame", sequence=rec["frame"])
             ids = rec["ids"]
             if ids.shape[::-1] != tuple(query.size):  # logged at the working resolution, like the frames
                 ids = cv2.resize(ids, tuple(query.size), interpolation=cv2.INTER_NEAREST)
-            stream.log("query/image", rr.Image(query.image(q)).compress(jpeg_quality=JPEG_QUALITY))
+            stream.log("query/image", query_image)
             stream.log("query/label", rr.SegmentationImage(ids, opacity=0.5))
             stream.log("query/boxes", _boxes(ids))
             if proposals is not None:
@@ -150,10 +157,10 @@ def write(path: Path, matched, model, tracks, records: list[dict], proposals: di
                 for k, mask in enumerate(obj.get("warped", [])):
                     warped = rr.SegmentationImage(mask.astype(np.uint8) * oid, opacity=0.3)
                     stream.log(f"query/warped/{oid}/{k}", warped)
-            for target in targets:
+            for target, target_image in zip(targets, target_images):
                 fm = matched.matches[target][q]
                 frames = matched.frames[target]
-                stream.log(f"{target}/image", rr.Image(frames.image(fm.target)).compress(jpeg_quality=JPEG_QUALITY))
+                stream.log(f"{target}/image", target_image)
                 src = np.zeros(frames.size[::-1], np.uint8)
                 for t in by_recording[target]:
                     if fm.target in t.masks:

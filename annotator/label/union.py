@@ -30,6 +30,7 @@ from annotator.io.labels import LabelWriter
 from annotator.label import coco
 from annotator.label.tracks import ObjectTrack
 from annotator.metrics import iou
+from annotator.threads import thread_map
 from annotator.warps import auto, colmap
 from annotator.warps.auto import ObjectWarp
 
@@ -173,56 +174,61 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
     query: FrameSet = m.frames["query"]
     disappeared = {t.id: _Disappeared(conf, inputs, t) for t in inputs.tracks if t.kind == "disappeared"}
     objects = {t.id: t.record() for t in inputs.tracks}
+
+    def label(q: int) -> dict:
+        """Query frame q's record: its label (ids at the source size), flags and per-object details."""
+        frame = int(query.source_indices[q])
+        ids = np.zeros(query.size[::-1], np.uint8)
+        rec = {"frame": frame, "objects": {}, "flags": []}
+        if frame in inputs.no_change_frames:
+            rec["flags"].append("marked no change")
+        # in the tracks' order: where two overlap the first keeps the pixels (a person's objects come first)
+        for t in ([] if frame in inputs.no_change_frames else inputs.tracks):
+            if t.kind == "appeared":
+                if q not in t.masks:
+                    continue
+                flags = (["low predicted IoU"] if t.scores[q] < conf["low_iou"] else []) + \
+                    (["cut by the border"] if touches_border(t.masks[q]) else []) + \
+                    ([UNMARKED] if q in t.unmarked else [])
+                ids[t.masks[q] & (ids == 0)] = t.id
+                rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
+                                        "sources": [{"frame": frame, "mode": "segmented in the query",
+                                                     "predicted_iou": round(t.scores[q], 3)}]}
+                continue
+            oid, warp = t.id, disappeared[t.id]
+            target = warp.track.recording
+            if target not in m.matches:
+                continue
+            frame_match = m.matches[target][q]
+            if frame_match.flagged and not conf["weak_matches"]:
+                if any(j in warp.track.masks for j in frame_match.neighbourhood):
+                    rec["objects"][oid] = {"kind": "disappeared", "confidence": 0.0, "sources": [],
+                                           "flags": ["no reliable match"]}
+                continue
+            mask, detail = warp.into(q, frame_match)
+            if not detail:
+                continue
+            if frame_match.flagged:
+                detail["flags"].insert(0, "weak match")
+            if mask is not None:
+                ids[mask & (ids == 0)] = oid
+                if touches_border(mask):
+                    detail["flags"].append("cut by the border")
+            rec["objects"][oid] = {"kind": "disappeared", **detail}
+        for o in rec["objects"].values():
+            rec["flags"] += [f for f in o["flags"] if f not in rec["flags"]]
+        if ids.shape[::-1] != tuple(query.source_size):
+            ids = cv2.resize(ids, tuple(query.source_size), interpolation=cv2.INTER_NEAREST)
+        rec["ids"] = ids
+        return rec
+
     records = []
     with atomic_dir(Path(out) / "labels", "pair", force) as tmp:
         writer = LabelWriter(tmp, query.source_size, objects, inputs.source, inputs.extra)
-        for q in range(len(query)):
-            frame = int(query.source_indices[q])
-            ids = np.zeros(query.size[::-1], np.uint8)
-            rec = {"frame": frame, "objects": {}, "flags": []}
-            if frame in inputs.no_change_frames:
-                rec["flags"].append("marked no change")
-            # in the tracks' order: where two overlap the first keeps the pixels (a person's objects come first)
-            for t in ([] if frame in inputs.no_change_frames else inputs.tracks):
-                if t.kind == "appeared":
-                    if q not in t.masks:
-                        continue
-                    flags = (["low predicted IoU"] if t.scores[q] < conf["low_iou"] else []) + \
-                        (["cut by the border"] if touches_border(t.masks[q]) else []) + \
-                        ([UNMARKED] if q in t.unmarked else [])
-                    ids[t.masks[q] & (ids == 0)] = t.id
-                    rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
-                                            "sources": [{"frame": frame, "mode": "segmented in the query",
-                                                         "predicted_iou": round(t.scores[q], 3)}]}
-                    continue
-                oid, warp = t.id, disappeared[t.id]
-                target = warp.track.recording
-                if target not in m.matches:
-                    continue
-                frame_match = m.matches[target][q]
-                if frame_match.flagged and not conf["weak_matches"]:
-                    if any(j in warp.track.masks for j in frame_match.neighbourhood):
-                        rec["objects"][oid] = {"kind": "disappeared", "confidence": 0.0, "sources": [],
-                                               "flags": ["no reliable match"]}
-                    continue
-                mask, detail = warp.into(q, frame_match)
-                if not detail:
-                    continue
-                if frame_match.flagged:
-                    detail["flags"].insert(0, "weak match")
-                if mask is not None:
-                    ids[mask & (ids == 0)] = oid
-                    if touches_border(mask):
-                        detail["flags"].append("cut by the border")
-                rec["objects"][oid] = {"kind": "disappeared", **detail}
-            for o in rec["objects"].values():
-                rec["flags"] += [f for f in o["flags"] if f not in rec["flags"]]
-            if ids.shape[::-1] != tuple(query.source_size):
-                ids = cv2.resize(ids, tuple(query.source_size), interpolation=cv2.INTER_NEAREST)
+        for rec in thread_map(label, range(len(query))):  # frames on threads, written in order
             details = {"flags": rec["flags"], "details": {str(k): {kk: vv for kk, vv in v.items() if kk != "warped"}
                                                           for k, v in rec["objects"].items()}}
-            writer.add(frame, ids, details=details)
-            rec["ids"] = ids
+            writer.add(rec["frame"], rec["ids"], details=details)
             records.append(rec)
         writer.close()
         coco.write(tmp / "coco.json", [(r["frame"], r["ids"]) for r in records],
