@@ -23,6 +23,7 @@ from annotator.io.atomic import atomic_file, write_json
 from annotator.matching import align, match, retrieval
 from annotator.matching.features import FeatureSet
 from annotator.matching.retrieval import RetrievalIndex
+from annotator.threads import thread_map
 
 confs = {"default": {"retrieval": retrieval.confs["vlad64"], "match": match.confs["mnn-ratio"],
                      "align": align.confs["viterbi"], "neighbour_frames": 2}}
@@ -82,7 +83,7 @@ def match_frames(conf: dict, query: FeatureSet, target: FeatureSet, g_query: np.
         near = idx[max(0, t - nb):t + nb + 1, :2].ravel()  # neighbours' best guesses
         cands.append(np.unique(np.concatenate([idx[t], near])))
     verifier = PairVerifier(conf["match"], query, target, image_size)
-    scores = [np.array([verifier(t, int(j)).num_inliers for j in c]) for t, c in enumerate(cands)]
+    scores = list(thread_map(lambda t: np.array([verifier(t, int(j)).num_inliers for j in cands[t]]), range(T)))
     best = np.array([c[s.argmax()] for c, s in zip(cands, scores)], float)
     path = align.viterbi(cands, scores, conf["align"], _slope(best))
     min_inl = conf["align"]["min_inliers"]
