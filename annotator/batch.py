@@ -9,8 +9,11 @@ Ray is imported here only, inside the functions: the single-pair commands never 
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
+import tempfile
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -18,7 +21,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from annotator.errors import CACHE_ERRORS, InputError
+from annotator.errors import CACHE_ERRORS, InputError, Terminated
+from annotator.signals import Deferred, kept_sigterm
 
 @dataclass
 class Task:
@@ -32,14 +36,16 @@ class Task:
 @dataclass
 class Outcome:
     name: str
-    status: str  # "done", "skipped" (finished before), "failed"
+    status: str  # "done", "skipped" (finished before), "failed", "interrupted" (Ctrl-C or SIGTERM)
     seconds: float = 0.0
     summary: dict | None = None
     error: str | None = None
 
 
 def start_ray(address: str | None) -> None:
-    """Connect to ``address`` (``auto`` or ``ray://host:port``) or start Ray on this machine (all its CPUs)."""
+    """Connect to ``address`` (``auto`` or ``ray://host:port``) or start Ray on this machine (all its CPUs), its
+    session folders (world-writable) inside a private temporary folder (mode 0700, removed at exit). Our SIGTERM
+    handling is kept (``ray.init`` installs its own)."""
     try:
         import ray
     except ImportError:
@@ -47,14 +53,44 @@ def start_ray(address: str | None) -> None:
     if ray.is_initialized():
         return
     settings = {"logging_level": "ERROR", "log_to_driver": True, "include_dashboard": False}
-    if address:
-        try:
-            ray.init(address=address, **settings)
-        except ConnectionError as e:
-            raise InputError(f"--address {address}: cannot reach the Ray cluster ({e}); start it with 'ray start "
-                             "--head' or check the address") from None
-    else:
-        ray.init(**settings)
+    with kept_sigterm():
+        if address:
+            try:
+                ray.init(address=address, **settings)
+            except ConnectionError as e:
+                raise InputError(f"--address {address}: cannot reach the Ray cluster ({e}); start it with 'ray start "
+                                 "--head' or check the address") from None
+            except ValueError as e:
+                if "ray[client]" not in str(e):
+                    raise
+                raise InputError(f"--address {address}: a ray:// address needs Ray's client: pip install "
+                                 "'ray[client]' (or use --address auto on a machine of the cluster)") from None
+        else:
+            base = tempfile.gettempdir()  # Ray's socket paths, ~65 bytes below its folder, must stay < 108 bytes
+            private = tempfile.mkdtemp(prefix="vscd-ray-", dir=base if len(base) <= 16 else "/tmp")  # mode 0700
+            atexit.register(_remove_session, private)
+            ray.init(_temp_dir=os.path.join(private, "r"), **settings)  # Ray makes its own folder 0777
+
+
+def _remove_session(folder: str) -> None:
+    """At exit: stop Ray, then remove its session folder (its processes may write logs there while they stop)."""
+    import ray
+
+    ray.shutdown()
+    for _ in range(50):
+        shutil.rmtree(folder, ignore_errors=True)
+        if not os.path.exists(folder):
+            return
+        time.sleep(0.1)
+
+
+class Interrupted(BaseException):
+    """Ctrl-C or SIGTERM during a batch: the outcomes so far (the unfinished ones "interrupted") and the signal's
+    exception, for the command to write its table before it stops."""
+
+    def __init__(self, outcomes: list[Outcome], cause: BaseException):
+        super().__init__("interrupted")
+        self.outcomes, self.cause = outcomes, cause
 
 
 def _call(run: Callable[..., dict], kwargs: dict) -> dict:
@@ -86,21 +122,31 @@ def run(tasks: Iterable[Task], workers: int, desc: str, progress: bool = True) -
     remote = ray.remote(num_cpus=cpus, max_retries=1)(_call)  # a crashed worker is retried once
     pending, outcomes, queue = {}, {}, list(range(len(tasks)))
     bar = tqdm(total=len(tasks), desc=desc, unit="pair", disable=not progress)
-    while queue or pending:
-        while queue and len(pending) < workers:
-            i = queue.pop(0)
-            pending[remote.remote(tasks[i].run, tasks[i].kwargs)] = i
-        (ready,), _ = ray.wait(list(pending), num_returns=1)
-        i = pending.pop(ready)
-        try:
-            res = ray.get(ready)
-        except ray.exceptions.RayError as e:  # the worker died twice (killed, out of memory)
-            res = {"error": f"its worker died: {str(e).splitlines()[0]}", "seconds": 0.0}
-        outcomes[i] = Outcome(tasks[i].name, "failed" if "error" in res else "done", round(res["seconds"], 1),
-                              res.get("summary"), res.get("error"))
-        bar.set_postfix_str(f"{tasks[i].name} {outcomes[i].status}")
-        bar.update()
-    bar.close()
+    try:
+        with Deferred() as interrupts:
+            while queue or pending:
+                while queue and len(pending) < workers:
+                    i = queue.pop(0)
+                    pending[remote.remote(tasks[i].run, tasks[i].kwargs)] = i
+                ready = []
+                while not ready:
+                    interrupts.check()
+                    ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+                i = pending.pop(ready[0])
+                try:
+                    res = ray.get(ready[0])
+                except ray.exceptions.RayError as e:  # the worker died twice (killed, out of memory)
+                    res = {"error": f"its worker died: {str(e).splitlines()[0]}", "seconds": 0.0}
+                outcomes[i] = Outcome(tasks[i].name, "failed" if "error" in res else "done",
+                                      round(res["seconds"], 1), res.get("summary"), res.get("error"))
+                bar.set_postfix_str(f"{tasks[i].name} {outcomes[i].status}")
+                bar.update()
+    except (KeyboardInterrupt, Terminated) as e:
+        for ref in pending:  # end the workers: a killed task leaves only its temporaries, cleared on a rerun
+            ray.cancel(ref, force=True)
+        raise Interrupted([outcomes.get(i, Outcome(t.name, "interrupted")) for i, t in enumerate(tasks)], e) from None
+    finally:
+        bar.close()
     return [outcomes[i] for i in range(len(tasks))]
 
 
@@ -119,24 +165,29 @@ def finished(folder: Path, key: str) -> dict | None:
 # --- the three batch jobs -----------------------------------------------------------------------------------------
 
 
-def _label_pair(inputs, out: str) -> dict:
+def _label_pair(inputs, out: str, force: bool) -> dict:
     from pipelines.pair import pipeline
 
     os.environ.setdefault("GLOG_minloglevel", "2")
-    return pipeline.main(pipeline.confs["default"], inputs, Path(out), progress=False).summary
+    return pipeline.main(pipeline.confs["default"], inputs, Path(out), progress=False, force=force).summary
 
 
-def pair(jobs: dict, out: Path, workers: int, progress: bool = True) -> list[Outcome]:
-    """Label every pair (``jobs``: name → ``pipelines.pair.pipeline.Inputs``) into ``out/<name>``."""
+def pair(jobs: dict, out: Path, workers: int, progress: bool = True, force: bool = False) -> list[Outcome]:
+    """Label every pair (``jobs``: name → ``pipelines.pair.pipeline.Inputs``) into ``out/<name>`` (``force``: also
+    where that folder holds files 'annotate pair' did not write)."""
     outcomes, tasks = {}, []
     for name, inputs in jobs.items():
         done = finished(out / name, inputs.key())
         if done is not None:
             outcomes[name] = Outcome(name, "skipped", 0.0, done)
         else:
-            tasks.append(Task(name, _label_pair, {"inputs": inputs, "out": str(out / name)}))
-    for outcome in run(tasks, workers, "label pairs", progress):
-        outcomes[outcome.name] = outcome
+            tasks.append(Task(name, _label_pair, {"inputs": inputs, "out": str(out / name), "force": force}))
+    try:
+        done = run(tasks, workers, "label pairs", progress)
+    except Interrupted as e:
+        outcomes.update((o.name, o) for o in e.outcomes)
+        raise Interrupted([outcomes[name] for name in jobs], e.cause) from None
+    outcomes.update((o.name, o) for o in done)
     return [outcomes[name] for name in jobs]
 
 
@@ -147,20 +198,27 @@ def _predict_pair(conf: dict, ref: str, query: str, out: str, model: str) -> dic
     return {"frames": len(res["frames"]), "frames_with_change": sum(f["changed_share"] > 0 for f in res["frames"])}
 
 
-def predict(conf: dict, labelled: dict[str, Path], pred: Path, model: str, workers: int,
-            progress: bool = True) -> list[Outcome]:
-    """VSCDNet's predictions for every labelled pair (``labelled``: name → its labels/ folder) into ``pred/<name>``,
-    from the reference and query recorded in its labels.json."""
+def recordings_of(labelled: dict[str, Path], roots: list[Path] = ()) -> dict[str, tuple[Path, Path]]:
+    """name → (reference, query) of every labelled pair (``labelled``: name → its labels/ folder), as its labels.json
+    names them (``LabelSet.recording``: only beside the labels or under ``roots``; checked by fingerprint)."""
     from annotator.io.labels import LabelSet
 
-    tasks = []
+    found = {}
     for name, labels in labelled.items():
-        meta = LabelSet.open(labels).index
-        if not meta.get("reference"):
+        label_set = LabelSet.open(labels)
+        if not label_set.index.get("reference"):
             raise InputError(f"{labels}: labelled without a reference recording; VSCDNet needs one (rerun the pair "
                              "with --ref, or leave it out of the set)")
-        tasks.append(Task(name, _predict_pair, {"conf": conf, "ref": meta["reference"], "query": meta["query"],
-                                                "out": str(pred / name), "model": str(model)}))
+        found[name] = (label_set.recording("reference", roots=roots), label_set.recording("query", roots=roots))
+    return found
+
+
+def predict(conf: dict, recordings: dict[str, tuple[Path, Path]], pred: Path, model: str, workers: int,
+            progress: bool = True) -> list[Outcome]:
+    """VSCDNet's predictions for every pair (``recordings``: name → (reference, query), see ``recordings_of``) into
+    ``pred/<name>``."""
+    tasks = [Task(name, _predict_pair, {"conf": conf, "ref": str(ref), "query": str(query), "out": str(pred / name),
+                                        "model": str(model)}) for name, (ref, query) in recordings.items()]
     return run(tasks, workers, "predict pairs", progress)
 
 
@@ -191,8 +249,10 @@ def table(outcomes: list[Outcome], columns: dict[str, Callable[[dict], str]]) ->
         cells = "  ".join(f"{fn(o.summary):>9s}" for fn in columns.values()) if o.summary else ""
         lines.append(f"{o.name[:28]:28s} {o.status:8s} {o.seconds:6.1f}s  " + (cells if o.status != "failed"
                                                                               else f"error: {o.error}"))
-    counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed")}
+    counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed", "interrupted")}
     lines.append(f"{len(outcomes)} pair(s): {counts['done']} done, {counts['skipped']} already finished (skipped), "
-                 f"{counts['failed']} failed" + (" — fix them and rerun: finished pairs are skipped"
-                                                 if counts["failed"] else ""))
+                 f"{counts['failed']} failed" + (f", {counts['interrupted']} interrupted" if counts["interrupted"]
+                                                 else "")
+                 + (" — fix them and rerun: finished pairs are skipped" if counts["failed"] else
+                    " — rerun to finish: finished pairs are skipped" if counts["interrupted"] else ""))
     return "\n".join(lines)

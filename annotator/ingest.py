@@ -9,6 +9,7 @@ resized to a working resolution that keeps the aspect ratio and stored losslessl
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ from annotator.io.recording import open_recording
 from annotator.threads import thread_map
 
 INGEST_VERSION = 1
+PNG_END = b"IEND\xaeB`\x82"  # the last 8 bytes of every PNG: its IEND chunk's type and CRC
 
 confs = {"default": {"stride": 1, "max_side": 640}}
 
@@ -103,6 +105,19 @@ class FrameSet:
             raise InputError(f"{self.path(i)}: cached frame is missing; delete {self.root} and rerun")
         return bgr[..., ::-1]
 
+    def intact(self) -> bool:
+        """Whether every cached frame is a whole PNG (ends with its IEND chunk): a frame emptied or cut short since
+        it was written (a full disk, a copy broken off) makes the cache be decoded again."""
+        for i in range(len(self)):
+            try:
+                with open(self.path(i), "rb") as f:
+                    f.seek(-len(PNG_END), os.SEEK_END)
+                    if f.read() != PNG_END:
+                        return False
+            except OSError:
+                return False
+        return True
+
     @classmethod
     def load(cls, root: Path) -> "FrameSet":
         d = json.loads((root / "index.json").read_text())
@@ -130,7 +145,10 @@ def main(conf: dict, recording: str | Path, out_dir: str | Path, name: str | Non
     if (root / "index.json").is_file():
         try:
             if json.loads((root / "index.json").read_text()).get("key") == key:
-                return FrameSet.load(root)
+                cached = FrameSet.load(root)
+                if cached.intact():
+                    return cached
+                warn(f"{root}: a cached frame is damaged; decoding again")
         except CACHE_ERRORS:
             warn(f"{root}: corrupt frame cache; decoding again")
     indices = sample_indices(rec.num_frames, rec.fps, stride=conf.get("stride"), every_s=conf.get("every_s"),

@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from functools import lru_cache
 
 import cv2
@@ -56,5 +56,8 @@ def thread_map(fn: Callable, items: Iterable, workers: int | None = None) -> Ite
                 yield pending.popleft().result()
         while pending:
             yield pending.popleft().result()
-    finally:
+    finally:  # stopped early (an item failed, the caller stopped reading): no worker goes on writing files
+        for future in pending:
+            future.cancel()
+        wait(pending)
         cv2.setNumThreads(opencv_threads)

@@ -87,7 +87,10 @@ def test_batch_equals_the_single_pair_run_and_isolates_a_failing_pair(tmp_path, 
     for rel in written:
         assert (single / "labels" / rel).read_bytes() == (out / "ex" / "labels" / rel).read_bytes(), rel
 
-    assert cli(["-q", "batch", "score", "--labels", str(out), "--workers", "2", "--json"]) == 0
+    assert cli(["-q", "batch", "score", "--labels", str(out), "--workers", "2", "--json"]) == 2  # recordings elsewhere
+    assert "--recordings" in capsys.readouterr().err
+    assert cli(["-q", "batch", "score", "--labels", str(out), "--workers", "2", "--recordings", str(EXAMPLE),
+                "--json"]) == 0
     scored = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [Path(p["labels"]).parent.name for p in scored["pairs"]] == ["ex"]
     assert scored["unlabelled_pairs"] == ["broken"]

@@ -220,7 +220,7 @@ def test_labels_export_to_the_papers_layout(tmp_path):
     (labels_dir / "labels.json").write_text(json.dumps(index))
     for sub in ("masks", "instances"):
         (labels_dir / sub).symlink_to(EXAMPLE / "gt" / sub)
-    (space,) = export.main([export.labelled_space(labels_dir)], tmp_path / "root", progress=False)
+    (space,) = export.main([export.labelled_space(labels_dir, roots=[EXAMPLE])], tmp_path / "root", progress=False)
     assert space == tmp_path / "root" / "test" / "run"
     assert len(list((space / "scene0_frames").glob("*.jpg"))) == 65
     assert len(list((space / "scene1_frames").glob("*.jpg"))) == 66

@@ -5,8 +5,9 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).parents[1] / "annotator"
-LAYERS = {"errors": 0, "geometry": 0, "metrics": 0, "io": 0, "threads": 0, "training": 0, "synth": 1, "ingest": 2,
-          "matching": 3, "warps": 4, "segment": 5, "label": 6, "score": 6, "eval": 7, "bench": 7, "batch": 7, "cli": 8}
+LAYERS = {"errors": 0, "geometry": 0, "metrics": 0, "io": 0, "signals": 0, "threads": 0, "training": 0, "synth": 1,
+          "ingest": 2, "matching": 3, "warps": 4, "segment": 5, "label": 6, "score": 6, "eval": 7, "bench": 7,
+          "batch": 7, "cli": 8}
 COMPOSITIONS = {"annotator.matching.chain": 6}  # the matching stages chained for a job: used from above only
 
 

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.errors import CACHE_ERRORS, warn
 from annotator.ingest import keyframe_indices
 from annotator.geometry import PinholeCamera, backproject_depth, project
 from annotator.io.atomic import atomic_dir, atomic_file
@@ -121,26 +122,44 @@ def pack(pair: Path, size: int, cache: Path, encoder=None, encoder_key: str = ""
     """Pack (or load the packed) generated pair at input size ``size``; with a frozen ``encoder``
     its tokens of every frame too (cached under ``encoder_key``)."""
     out = cache / "packed" / f"{pair.parent.name}_{pair.name}_{size}_v{PACK_VERSION}"
-    if not (out / "ref.npy").is_file():
+    packed, corrupt = None, False
+    if (out / "ref.npy").is_file():
+        try:
+            packed = _load_packed(pair, out)
+        except CACHE_ERRORS:  # a truncated or emptied file of an earlier run: pack again
+            warn(f"{out}: corrupt packed pair; packing it again")
+            corrupt = True
+    if packed is None:
         labels = LabelSet.open(pair / "gt")
         query = read_frames(pair / "query.mp4")
-        with atomic_dir(out, "pack") as tmp:
+        with atomic_dir(out, "pack", force=corrupt) as tmp:  # a corrupt one also holds the depth and tokens added
             np.save(tmp / "ref.npy", transforms.resize_frames(read_frames(pair / "reference.mp4"), size))
             np.save(tmp / "query.npy", transforms.resize_frames(query, size))
             np.save(tmp / "masks.npy", transforms.resize_masks([labels.mask(f) for f in range(len(query))], size)
                     .astype(np.float16))
             np.save(tmp / "overlap.npy", overlap_matrix(pair, "query", "reference", step=16).astype(np.float32))
-    load = lambda k: np.load(out / f"{k}.npy")  # noqa: E731
-    packed = PackedPair(pair.name, load("ref"), load("query"), load("masks").astype(np.float32), load("overlap"),
-                        geometry=pack_geometry(pair, out))
+        packed = _load_packed(pair, out)
     if encoder is not None:
         for rec in ("ref", "query"):
             path = out / f"{rec}_tokens_{encoder_key}.npy"
-            if not path.is_file():
+            tokens = None
+            if path.is_file():
+                try:
+                    tokens = np.load(path)
+                except CACHE_ERRORS:
+                    warn(f"{path}: corrupt token cache; encoding again")
+            if tokens is None:
+                tokens = _tokens(encoder, getattr(packed, rec))
                 with atomic_file(path) as tmp:
-                    np.save(tmp, _tokens(encoder, getattr(packed, rec)))
-            setattr(packed, f"{rec}_tokens", np.load(path))
+                    np.save(tmp, tokens)
+            setattr(packed, f"{rec}_tokens", tokens)
     return packed
+
+
+def _load_packed(pair: Path, out: Path) -> PackedPair:
+    load = lambda k: np.load(out / f"{k}.npy")  # noqa: E731
+    return PackedPair(pair.name, load("ref"), load("query"), load("masks").astype(np.float32), load("overlap"),
+                      geometry=pack_geometry(pair, out))
 
 
 def pack_all(pairs: list[Path], size: int, cache: Path, encoder=None, encoder_key: str = "",

@@ -14,12 +14,13 @@ import os
 import signal
 import sys
 
-from annotator.cli import batch, data, label, matching, model, segmenter
 from annotator.errors import InputError, Terminated
 from annotator.io import atomic
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from annotator.cli import batch, data, label, matching, model, segmenter  # light: the stages load in the commands
+
     parser = argparse.ArgumentParser(prog="annotate", description=(
         "Label video scene change detection data: generate synthetic pairs with exact ground truth, "
         "ingest recordings, segment objects, train and measure the project's models."))
@@ -40,16 +41,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _os_error(e: OSError) -> str:
-    path = e.filename or "output"
+    path = atomic.final_path(e.filename) if e.filename else "output"
     if e.errno == errno.ENOSPC:
-        return f"{path}: no space left on the device; free some space (or write elsewhere) and rerun"
+        disk = f" ({atomic.mount_point(e.filename)})" if e.filename else ""
+        return f"{path}: no space left on the device{disk}; free some space (or write elsewhere) and rerun"
     if isinstance(e, PermissionError):
         return f"{path}: permission denied; make it readable/writable for you or choose another path"
     return f"{path}: {e.strerror or e}; check the path and rerun"
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:  # Ctrl-C while a command's help loads what it lists
+        print("interrupted", file=sys.stderr)
+        return 130
     if not args.verbose:
         os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's log lines, before pycolmap is imported
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: atomic.terminate())
@@ -64,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     except OSError as e:
+        if getattr(args, "out", None) is not None:
+            e = atomic.disk_full_error(e, args.out)
         print(f"error: {_os_error(e)}", file=sys.stderr)
         return 1
     except (KeyboardInterrupt, Terminated) as e:

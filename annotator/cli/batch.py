@@ -45,7 +45,7 @@ def _value(parse, value, what: str):
 
 def read_manifest(manifest: Path) -> dict:
     """name → ``pipelines.pair.pipeline.Inputs``; paths relative to the manifest's folder; every row checked."""
-    from annotator.label.union import WARPS
+    from annotator.warps import WARPS
     from pipelines.pair import pipeline
 
     jobs = {}
@@ -96,13 +96,21 @@ def _pair_columns() -> dict:
 
 def cmd_batch_pair(args) -> int:
     from annotator import batch
-    from annotator.io.atomic import write_json
+    from annotator.io.atomic import claim_entries, recording_interruption, write_json
 
     jobs = read_manifest(args.manifest)
     inputs = [p for job in jobs.values() for p in (job.query, job.auxiliary, job.reference, job.prompts)]
     opt.check_output(args.out, [args.manifest, *inputs])
+    claim_entries(args.out, "batch pair", ["batch.json", *jobs], args.force)
     batch.start_ray(args.address)
-    outcomes = batch.pair(jobs, args.out, args.workers, progress=not args.quiet)
+    try:
+        outcomes = batch.pair(jobs, args.out, args.workers, progress=not args.quiet, force=args.force)
+    except batch.Interrupted as e:  # the table of what finished, then the command's one line and exit status
+        with recording_interruption():
+            write_json(args.out / "batch.json", {"manifest": str(args.manifest.resolve()),
+                                                 "pairs": [o.__dict__ for o in e.outcomes]})
+        print(batch.table(e.outcomes, _pair_columns()))
+        raise e.cause from None
     write_json(args.out / "batch.json", {"manifest": str(args.manifest.resolve()),
                                          "pairs": [o.__dict__ for o in outcomes]})
     print(batch.table(outcomes, _pair_columns()))
@@ -138,11 +146,15 @@ def cmd_batch_score(args) -> int:
         print(f"{name}: no labels (its 'batch pair' run failed or did not finish); left out of the score")
     if args.out:
         opt.check_output(args.out, [args.labels])
+    recordings = batch.recordings_of(labelled, args.recordings)  # every pair checked before any work
     batch.start_ray(args.address)
     conf = predict_conf(args)
     with tempfile.TemporaryDirectory() as tmp:
         pred = args.out or Path(tmp)
-        outcomes = batch.predict(conf, labelled, pred, args.model, args.workers, progress=not args.quiet)
+        try:
+            outcomes = batch.predict(conf, recordings, pred, args.model, args.workers, progress=not args.quiet)
+        except batch.Interrupted as e:
+            raise e.cause from None
         failed = {o.name: o.error for o in outcomes if o.status == "failed"}
         for name, error in failed.items():
             print(f"{name}: prediction failed: {error}")
@@ -166,7 +178,10 @@ def cmd_batch_synth(args) -> int:
     opt.check_output(args.out)
     conf = synth_conf(args)
     batch.start_ray(args.address)
-    outcomes = batch.synth(conf, args.out, args.pairs, args.seed, args.workers, args.force, not args.quiet)
+    try:
+        outcomes = batch.synth(conf, args.out, args.pairs, args.seed, args.workers, args.force, not args.quiet)
+    except batch.Interrupted as e:
+        raise e.cause from None
     print(batch.table(outcomes, {"changes": lambda s: str(s["changes"]["total"])}))
     print(json.dumps({"out": str(args.out), "pairs": [o.__dict__ for o in outcomes]}))
     return 1 if any(o.status == "failed" for o in outcomes) else 0
@@ -202,6 +217,7 @@ def add_commands(sub, bench) -> None:
                                     "skips finished pairs and redoes failed or interrupted ones.")
     p.add_argument("--manifest", type=Path, required=True, help="JSON or CSV: one row per pair (ref, query, aux, ...)")
     p.add_argument("--out", type=Path, required=True, help="output folder (one sub-folder per pair)")
+    opt.add_force(p)
     _add_ray(p)
     p.set_defaults(func=cmd_batch_pair)
 
@@ -211,6 +227,7 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--out", type=Path, help="keep the predictions here (one sub-folder per pair)")
     opt.add_keyframes(p)
     opt.add_precision(p)
+    opt.add_recordings(p)
     p.add_argument("--resolution", type=opt.resolution, default=1024,
                    help="score at this resolution (the paper's 1024; 0 = native)")
     opt.add_json(p)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from annotator.cli import options as opt
+from annotator.errors import InputError
 
 
 def synth_conf(args):
@@ -35,8 +36,11 @@ def cmd_synth(args) -> None:
 def cmd_export_paper(args) -> None:
     from annotator.synth import export
 
-    opt.check_output(args.out, [args.data or args.labels])
-    spaces = export.generated_spaces(args.data) if args.data else [export.labelled_space(args.labels)]
+    if args.data and (args.ref or args.query or args.recordings):
+        raise InputError("--ref, --query and --recordings go with --labels (generated pairs name their own)")
+    opt.check_output(args.out, [args.data or args.labels, args.ref, args.query])
+    spaces = (export.generated_spaces(args.data) if args.data else
+              [export.labelled_space(args.labels, args.ref, args.query, args.recordings)])
     spaces = export.main(spaces, args.out, split=args.split, progress=not args.quiet, force=args.force)
     print(f"{len(spaces)} space(s) written under {args.out / args.split}")
 
@@ -100,6 +104,10 @@ def add_commands(sub, bench) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--data", type=Path, help="folder of generated pairs (or one pair)")
     g.add_argument("--labels", type=Path, help="the labels folder annotate pair wrote (OUT/labels)")
+    p.add_argument("--ref", type=Path, help="with --labels: the reference recording (default: the one labels.json "
+                                            "names, where it lies beside the labels folder or under --recordings)")
+    p.add_argument("--query", type=Path, help="with --labels: the query recording (default: as for --ref)")
+    opt.add_recordings(p)
     p.add_argument("--out", type=Path, required=True, help="dataset root to write")
     p.add_argument("--split", default="test", choices=["train", "test"])
     opt.add_force(p)

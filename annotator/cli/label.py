@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from annotator.cli import options as opt
-from annotator.errors import InputError
+from annotator.errors import InputError, warn
 
 
 def cmd_pair(args) -> None:
@@ -23,10 +23,13 @@ def cmd_pair(args) -> None:
                            verbose=args.verbose)
     print(pipeline.table(result.summary))
     print(json.dumps(result.summary))
-    if args.spawn:
+    if args.spawn:  # the labels are written: a viewer that cannot start is a warning, not a failed run
         from annotator.label import review
 
-        review.spawn(Path(result.summary["review"]))
+        try:
+            review.spawn(Path(result.summary["review"]))
+        except InputError as e:
+            warn(str(e))
 
 
 def cmd_review(args) -> None:
@@ -35,8 +38,8 @@ def cmd_review(args) -> None:
     path = args.run / "review.rrd" if args.run.is_dir() else args.run
     if not path.is_file():
         raise InputError(f"{args.run}: no review.rrd; pass the --out folder of 'annotate pair'")
-    review.spawn(path)
-    print(f"opened {path} in the Rerun viewer")
+    review.spawn(path, args.bind)
+    print(f"opened {path} in the Rerun viewer (its server on {args.bind})")
 
 
 def cmd_eval_labels(args) -> None:
@@ -62,8 +65,6 @@ def cmd_bench_pair(args) -> None:
 
 
 def add_commands(sub, evaluate, bench) -> None:
-    from annotator.label.union import WARPS
-
     p = sub.add_parser("pair", help="label a reference / query / auxiliary triple (warp-and-segment) with a review",
                        description="Match the recordings, propose the changed objects (VSCDNet) and add the "
                                    "prompted ones, segment and propagate each, warp the "
@@ -74,8 +75,7 @@ def add_commands(sub, evaluate, bench) -> None:
     p.add_argument("--ref", type=Path, help="reference recording (for objects no auxiliary frame sees)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--prompts", type=Path, help="the prompts file (README: 'The prompts file')")
-    p.add_argument("--warp", choices=WARPS, default="auto",
-                   help="how disappeared objects reach the query (default auto)")
+    opt.add_warp(p)
     p.add_argument("--segmenter", default="bundled", help="'bundled' or your SAM / SAM2 ONNX export (folder or file)")
     p.add_argument("--intrinsics", type=opt.intrinsics, metavar="FX,FY,CX,CY",
                    help="pinhole intrinsics at the source resolution (else COLMAP estimates them)")
@@ -97,6 +97,9 @@ def add_commands(sub, evaluate, bench) -> None:
 
     p = sub.add_parser("review", help="open a finished 'annotate pair' run in the Rerun viewer")
     p.add_argument("run", type=Path, help="the --out folder of 'annotate pair' (or its review.rrd)")
+    p.add_argument("--bind", default="127.0.0.1",
+                   help="address the viewer's server listens on (default 127.0.0.1: this machine only; 0.0.0.0 or "
+                        ":: lets other machines connect)")
     p.set_defaults(func=cmd_review)
 
     e = evaluate.add_parser("labels", help="annotate pair on generated pairs against their exact ground truth")
@@ -107,7 +110,7 @@ def add_commands(sub, evaluate, bench) -> None:
                         "per missed object and the removal of each invented one")
     e.add_argument("--changes", type=opt.int_range(0, 200), metavar="LO-HI",
                    help="changed objects per generated pair (0: no-change pairs, for the false alarms)")
-    e.add_argument("--warp", choices=WARPS, default="auto")
+    opt.add_warp(e)
     e.add_argument("--segmenter", default="bundled")
     e.add_argument("--data", type=Path, help="label these generated pairs instead of generating")
     e.add_argument("--work", type=Path, help="keep pairs and runs here (reruns reuse them)")
@@ -118,7 +121,7 @@ def add_commands(sub, evaluate, bench) -> None:
     b.add_argument("--lengths", type=opt.int_list(10, 100_000), default=[100, 300], help="frames per recording")
     b.add_argument("--size", type=opt.size, default=[640, 480])
     b.add_argument("--changes", type=opt.integer(0, 200), default=10, help="changed objects")
-    b.add_argument("--warp", choices=WARPS, default="homography")
+    opt.add_warp(b, "homography")
     b.add_argument("--proposals", action="store_true", help="the automatic mode: no prompts, the proposals only")
     opt.add_seed(b)
     b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")

@@ -126,8 +126,6 @@ def cmd_bench_model(args) -> None:
 
 
 def add_commands(sub, train, evaluate, bench) -> None:
-    from vscd_model.train import confs
-
     p = sub.add_parser("score", help="score change predictions against labels (the paper's frame-wise F1 and more)",
                        description="Frame-wise F1 as the paper's public code defines it, IoU, precision, recall, "
                                    "false-alarm rate on empty-label frames, flagged-frame hit rate; per pair, "
@@ -171,7 +169,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
 
     t = train.add_parser("model", help="train VSCDNet on generated pairs (train/validation seeds)")
     t.add_argument("--out", type=Path, required=True, help="folder for weights.pt and model.json")
-    t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
+    opt.add_named(t, "--conf", opt.ConfNames("vscd_model.train"), "bundled", "CONF", "training settings")
     opt.add_cache(t, "vscd", "generated and packed training pairs")
     t.add_argument("--encoder", choices=["small", "sam_vit_b"], default="small",
                    help="frame encoder trained from scratch or loaded (the bundled conf uses the segmenter's)")

@@ -7,18 +7,19 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import math
 import os
 import re
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 from annotator.errors import InputError
+from annotator.io import USER_CACHE
 from annotator.io.atomic import check_replaceable
 
 MAX_SIDE = 8192  # the largest frame side any command accepts
-USER_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vscd-annotator"
-"""Where training and evaluation keep generated data by default (not the folder the command runs in)."""
 
 
 def integer(lo: int, hi: int | None = None):
@@ -120,6 +121,39 @@ def resolution(text: str) -> int:
     return value
 
 
+class ConfNames(Sequence):
+    """The names of a module's ``confs`` (or another collection of names) as an option's choices, read when
+    argparse first needs them (a value given, that command's help): building the parser imports no stage module,
+    so ``annotate --help`` and a usage error never wait for torch or OpenCV."""
+
+    def __init__(self, module: str, attribute: str = "confs"):
+        self.module, self.attribute = module, attribute
+        self._names: list[str] | None = None
+
+    def _load(self) -> list[str]:
+        if self._names is None:
+            names = getattr(importlib.import_module(self.module), self.attribute)
+            self._names = sorted(names) if isinstance(names, dict) else list(names)
+        return self._names
+
+    def __getitem__(self, i):
+        return self._load()[i]
+
+    def __len__(self) -> int:
+        return len(self._load())
+
+
+def add_named(p: argparse.ArgumentParser, flag: str, names: ConfNames, default: str, metavar: str,
+              help: str) -> None:
+    """An option taking one of ``names``; the help lists them (``%(choices)s`` is expanded only when shown)."""
+    p.add_argument(flag, choices=names, default=default, metavar=metavar,
+                   help=f"{help}: %(choices)s (default {default})")
+
+
+def add_warp(p: argparse.ArgumentParser, default: str = "auto") -> None:
+    add_named(p, "--warp", ConfNames("annotator.warps", "WARPS"), default, "MODE",
+              "how disappeared objects reach the query")
+
 SEED = integer(0, 2**32 - 1)
 COUNT = integer(1, 100_000)
 PROBABILITY = number(0.0, 1.0)
@@ -131,9 +165,7 @@ def add_seed(p: argparse.ArgumentParser, default: int = 0, help: str = "random s
 
 
 def add_preset(p: argparse.ArgumentParser, help: str = "generator preset") -> None:
-    from annotator.synth.generate import confs
-
-    p.add_argument("--preset", choices=sorted(confs), default="default", help=help)
+    add_named(p, "--preset", ConfNames("annotator.synth.generate"), "default", "PRESET", help)
 
 
 def add_pairs(p: argparse.ArgumentParser, default: int, help: str = "number of generated pairs") -> None:
@@ -186,6 +218,13 @@ def add_json(p: argparse.ArgumentParser) -> None:
 
 def add_cache(p: argparse.ArgumentParser, name: str, what: str) -> None:
     p.add_argument("--cache", type=Path, default=USER_CACHE / name, help=f"{what} (default {USER_CACHE / name})")
+
+
+def add_recordings(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--recordings", type=Path, action="append", default=[], metavar="DIR",
+                   help="read the recordings a labels.json names under DIR too (repeatable; by default only those "
+                        "in the folder that holds the labels folder: a labels folder from elsewhere could name any "
+                        "file)")
 
 
 def add_force(p: argparse.ArgumentParser) -> None:

@@ -38,11 +38,9 @@ def cmd_eval_segmenter(args) -> None:
 
 
 def add_commands(train, evaluate) -> None:
-    from annotator.segment.train import confs
-
     t = train.add_parser("segmenter", help="train the bundled promptable segmenter on generated frames")
     t.add_argument("--out", type=Path, required=True, help="folder for encoder.onnx, decoder.onnx, model.json")
-    t.add_argument("--conf", choices=sorted(confs), default="bundled", help="training settings")
+    opt.add_named(t, "--conf", opt.ConfNames("annotator.segment.train"), "bundled", "CONF", "training settings")
     t.add_argument("--init", type=Path, help="the model a fine-tuning conf starts from (a folder this command wrote)")
     opt.add_cache(t, "segmenter", "rendered training frames")
     opt.add_force(t)

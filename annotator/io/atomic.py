@@ -2,7 +2,9 @@
 half-written result behind, and what was there before survives until the new one is complete.
 
 A folder written by :func:`atomic_dir` carries a manifest (``.annotate-manifest.json``) that
-lists every file in it and the kind of output it is. The tool replaces a folder only when that
+lists every file in it and the kind of output it is; a folder a command shares with the user's own
+files (``annotate pair --out``) carries one that lists the entries the command writes there
+(:func:`claim_entries`). The tool replaces a folder only when that
 manifest says the same kind of output wrote every file there; anything else (a user's folder, a
 file someone added, another command's output) is refused unless the caller passes ``force``.
 Temporaries are named after the process that made them, so a later run removes those that a
@@ -12,15 +14,13 @@ killed run left behind.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import re
 import shutil
 import threading
 from pathlib import Path
-
-import cv2
-import numpy as np
 
 from annotator.errors import CACHE_ERRORS, InputError, Terminated
 
@@ -40,12 +40,9 @@ def write_manifest(folder: Path, kind: str) -> None:
 def foreign_files(folder: Path, kind: str) -> list[str]:
     """Files in ``folder`` that an output of ``kind`` did not write (all of them without a manifest)."""
     folder = Path(folder)
-    try:
-        manifest = json.loads((folder / MANIFEST).read_text())
-        ours = set(manifest["files"]) if manifest.get("written_by") == _TOOL and manifest.get("kind") == kind else set()
-    except CACHE_ERRORS:
-        ours = set()
-    return sorted(_files(folder) - ours)
+    manifest = _read_manifest(folder) or {}
+    ours = manifest.get("files") if manifest.get("kind") == kind else None
+    return sorted(_files(folder) - set(ours or []))
 
 
 def check_replaceable(path: Path, kind: str, force: bool = False) -> None:
@@ -59,6 +56,38 @@ def check_replaceable(path: Path, kind: str, force: bool = False) -> None:
     if foreign:
         raise InputError(f"{path}: holds {len(foreign)} file(s) that 'annotate {kind}' did not write (e.g. "
                          f"{foreign[0]}); give a new or empty folder, or add --force to replace it")
+
+
+def _read_manifest(folder: Path) -> dict | None:
+    try:
+        manifest = json.loads((Path(folder) / MANIFEST).read_text())
+    except CACHE_ERRORS:
+        return None
+    return manifest if isinstance(manifest, dict) and manifest.get("written_by") == _TOOL else None
+
+
+def claim_entries(folder: Path, kind: str, entries: list[str], force: bool = False) -> None:
+    """Before ``kind`` writes ``entries`` (names directly in ``folder``: e.g. ``annotate pair``'s review.rrd,
+    summary.json, labels/, work/) into a folder it may share with the user's own files: refuse when the folder is
+    another command's output, or when an entry is already there and this kind's manifest does not list it (the
+    user's own summary.json), unless ``force``; then record the entries in the folder's manifest, so that a rerun
+    (also after a kill) may replace them, and the user's other files stay as they are."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{folder}: is a file, not a folder; give a folder path for the output")
+    manifest = _read_manifest(folder) or {}
+    ours = manifest.get("entries") if manifest.get("kind") == kind else None
+    if not force and manifest and ours is None:
+        raise InputError(f"{folder}: holds the output of 'annotate {manifest.get('kind')}'; give 'annotate {kind}' "
+                         "a new or empty folder, or add --force to write into it")
+    if not force:
+        foreign = [e for e in entries if (folder / e).exists() and e not in (ours or [])]
+        if foreign:
+            raise InputError(f"{folder}: {foreign[0]} is not an earlier output of 'annotate {kind}' and would be "
+                             "replaced; move it away or give another folder, or add --force to replace it")
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(folder / MANIFEST, {"written_by": _TOOL, "kind": kind,
+                                   "entries": sorted(set(entries) | set(ours or []))})
 
 
 def _alive(pid: int) -> bool:
@@ -98,6 +127,38 @@ def _tmp_name(path: Path, tag: str = "tmp") -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{tag}{path.suffix if tag == 'tmp' else ''}")
 
 
+_TEMPORARY = re.compile(r"\.(.+)\.\d+\.(tmp|old)(\..*)?")
+FULL_BELOW = 1 << 20
+"""Free bytes under which a failed write is taken for a full disk (numpy and libpng report a short write
+without ENOSPC)."""
+
+
+def final_path(path: Path | str) -> Path:
+    """The path a user knows for a path inside this module's temporaries (``.labels.123.tmp/masks/x.png`` →
+    ``labels/masks/x.png``): what an error message names."""
+    return Path(*(hit[1] if (hit := _TEMPORARY.fullmatch(part)) else part for part in Path(path).parts))
+
+
+def mount_point(path: Path | str) -> Path:
+    """The mount point of the file system that holds ``path`` (or would hold it)."""
+    p = Path(os.path.abspath(path))
+    while not p.exists() or (not os.path.ismount(p) and p != p.parent):
+        p = p.parent
+    return p
+
+
+def disk_full_error(e: OSError, path: Path | str) -> OSError:
+    """``e``, raised while writing ``path``, as the user should hear it: ENOSPC naming the final path where the
+    disk is full (whatever errno the writer gave), else ``e`` itself."""
+    full = e.errno == errno.ENOSPC
+    if not full:
+        with contextlib.suppress(OSError):
+            full = shutil.disk_usage(mount_point(path)).free < FULL_BELOW
+    if not full:
+        return e
+    return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(final_path(e.filename or path)))
+
+
 _terminated = threading.Event()
 
 
@@ -113,8 +174,22 @@ def terminated() -> bool:
     return _terminated.is_set()
 
 
+_recording_interruption = threading.local()
+
+
+@contextlib.contextmanager
+def recording_interruption():
+    """Let the block commit what a command writes of its own interruption (``batch pair``'s table of the pairs
+    that finished) after a SIGTERM, which otherwise stops every commit."""
+    _recording_interruption.on = True
+    try:
+        yield
+    finally:
+        _recording_interruption.on = False
+
+
 def _commit_allowed() -> None:
-    if _terminated.is_set():
+    if _terminated.is_set() and not getattr(_recording_interruption, "on", False):
         raise Terminated()
 
 
@@ -133,6 +208,10 @@ def atomic_dir(final: Path, kind: str, force: bool = False):
         yield tmp
         write_manifest(tmp, kind)
         _commit_allowed()
+    except OSError as e:
+        error = disk_full_error(e, final)  # before the clean-up frees the space
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise error from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -155,6 +234,10 @@ def atomic_file(path: Path):
     try:
         yield tmp
         _commit_allowed()
+    except OSError as e:
+        error = disk_full_error(e, path)  # before the clean-up frees the space
+        tmp.unlink(missing_ok=True)
+        raise error from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -168,9 +251,14 @@ def write_json(path: Path, obj) -> None:
         tmp.write_text(text)
 
 
-def write_image(path: Path, image: np.ndarray, params: list[int] | None = None) -> None:
-    """Write an image with OpenCV (RGB input for 3-channel images)."""
+def write_image(path: Path, image, params: list[int] | None = None) -> None:
+    """Write an image (a numpy array) with OpenCV (RGB input for 3-channel images)."""
+    import cv2  # here, not at the top: the command line's parser imports this module
+    import numpy as np
+
     img = image[..., ::-1] if image.ndim == 3 else image
-    with atomic_file(path) as tmp:
-        if not cv2.imwrite(str(tmp), np.ascontiguousarray(img), params or []):
-            raise OSError(f"could not write {path}")
+    ok, encoded = cv2.imencode(Path(path).suffix, np.ascontiguousarray(img), params or [])
+    if not ok:
+        raise ValueError(f"{path}: OpenCV cannot encode this image as {Path(path).suffix}")
+    with atomic_file(path) as tmp:  # written by Python: a full disk raises ENOSPC (libpng only prints a line)
+        tmp.write_bytes(encoded.tobytes())

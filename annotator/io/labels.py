@@ -12,6 +12,7 @@ Frame numbers are indices into the query recording as given (before any sampling
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,8 +21,10 @@ from PIL import Image
 
 from annotator.errors import InputError
 from annotator.io.atomic import atomic_file, write_image, write_json
+from annotator.io.recording import fingerprint
 
 LABELS_VERSION = 1
+ROLE_OPTIONS = {"query": "query", "reference": "ref", "auxiliary": "aux"}  # a recording's command-line option
 
 
 def frame_name(frame: int) -> str:
@@ -104,6 +107,33 @@ class LabelSet:
                        [int(f["frame"]) for f in meta["frames"]], meta.get("source", ""), meta)
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"{index}: malformed labels.json ({e}); regenerate the labels") from None
+
+    def recording(self, role: str, given: Path | None = None, roots: Sequence[Path] = ()) -> Path:
+        """The ``role`` recording ("query", "reference") these labels were made from: ``given`` on the command
+        line, else the path labels.json names, read only where it lies in the folder that holds the labels folder
+        (an ``annotate pair`` run) or under one of ``roots`` (``--recordings``): a labels folder from someone else
+        could name any file the user can read. Either way its content must be the one the labels were made from
+        (labels.json's fingerprint), so a recording replaced since is refused instead of paired with old masks."""
+        named = self.index.get(role)
+        if given is None:
+            if not named:
+                raise InputError(f"{self.root}: these labels name no {role} recording; pass it on the command line")
+            path = Path(named) if Path(named).is_absolute() else self.root / named
+            trusted = [self.root.resolve().parent, *(Path(r).resolve() for r in roots)]
+            real = path.resolve()
+            if not any(real == t or t in real.parents for t in trusted):
+                raise InputError(f"{self.root / 'labels.json'}: names the {role} recording {named}, outside "
+                                 f"{trusted[0]}; pass it on the command line (--{ROLE_OPTIONS[role]}), or allow the "
+                                 "folder it is in with --recordings DIR")
+        else:
+            path = Path(given)
+        if not path.exists():
+            raise InputError(f"{path}: no such file or folder (the {role} recording of the labels in {self.root})")
+        recorded = self.index.get(f"{role}_fingerprint")
+        if recorded and fingerprint(path) != recorded:
+            raise InputError(f"{path}: not the {role} recording the labels in {self.root} were made from (its "
+                             "content differs: replaced since?); pass that recording, or label this one again")
+        return path
 
     def mask(self, frame: int) -> np.ndarray:
         return self._read(self.root / "masks" / f"{frame_name(frame)}.png") > 0

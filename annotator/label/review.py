@@ -22,11 +22,16 @@ with a blueprint that lays this out. ``annotate review DIR`` opens it in the vie
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from annotator.errors import InputError
+from annotator.io import USER_CACHE
 from annotator.io.atomic import atomic_file
 from annotator.threads import thread_map
 
@@ -120,59 +125,68 @@ def write(path: Path, matched, model, tracks, records: list[dict], proposals: di
     keyframes (``coverage.ViewCoverage``), when they were placed."""
     import rerun as rr
 
+    stream = rr.RecordingStream("vscd-annotator review")
+    sink = stream.binary_stream()  # bytes written by Python below: a full disk is an OSError, never a hang
+    try:
+        _log(stream, matched, model, tracks, records, proposals, views)
+    finally:  # also after an error: the stream closed, its bytes taken (else Rerun warns that it drops them)
+        stream.disconnect()
+        data = sink.read(flush=False) or b""  # once, at the end: reads in between break its offsets (rerun 0.46)
+    with atomic_file(Path(path)) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def _log(stream, matched, model, tracks, records: list[dict], proposals: dict | None, views) -> None:
+    import rerun as rr
+
     query = matched.frames["query"]
     targets = [t for t in ("auxiliary", "reference") if t in matched.matches]
     by_recording = {rec: [t for t in tracks if t.recording == rec] for rec in ("query", *targets)}
-    with atomic_file(Path(path)) as tmp:
-        stream = rr.RecordingStream("vscd-annotator review")
-        stream.save(str(tmp))
-        stream.send_blueprint(_blueprint(targets, bool(model is not None and model.ok), proposals is not None))
-        context = _context(tracks)
-        for root in ("query", *targets):
-            stream.log(root, rr.AnnotationContext(context), static=True)
-        if model is not None and model.ok:
-            _log_3d(stream, model, views)
+    stream.send_blueprint(_blueprint(targets, bool(model is not None and model.ok), proposals is not None))
+    context = _context(tracks)
+    for root in ("query", *targets):
+        stream.log(root, rr.AnnotationContext(context), static=True)
+    if model is not None and model.ok:
+        _log_3d(stream, model, views)
+    if proposals is not None:
+        stream.log("proposals", rr.TextDocument(_proposal_table(proposals), media_type=rr.MediaType.MARKDOWN),
+                   static=True)
+    candidates = _candidate_boxes(proposals, query)
+
+    def images(q: int) -> list:
+        """Query frame q and its matched frames, read and compressed on a worker thread."""
+        return [rr.Image(fs.image(i)).compress(jpeg_quality=JPEG_QUALITY) for fs, i in
+                ((query, q), *((matched.frames[t], matched.matches[t][q].target) for t in targets))]
+
+    for (q, rec), (query_image, *target_images) in zip(enumerate(records), thread_map(images, range(len(records)))):
+        stream.set_time("frame", sequence=rec["frame"])
+        ids = rec["ids"]
+        if ids.shape[::-1] != tuple(query.size):  # logged at the working resolution, like the frames
+            ids = cv2.resize(ids, tuple(query.size), interpolation=cv2.INTER_NEAREST)
+        stream.log("query/image", query_image)
+        stream.log("query/label", rr.SegmentationImage(ids, opacity=0.5))
+        stream.log("query/boxes", _boxes(ids))
         if proposals is not None:
-            stream.log("proposals", rr.TextDocument(_proposal_table(proposals), media_type=rr.MediaType.MARKDOWN),
-                       static=True)
-        candidates = _candidate_boxes(proposals, query)
-
-        def images(q: int) -> list:
-            """Query frame q and its matched frames, read and compressed on a worker thread."""
-            return [rr.Image(fs.image(i)).compress(jpeg_quality=JPEG_QUALITY) for fs, i in
-                    ((query, q), *((matched.frames[t], matched.matches[t][q].target) for t in targets))]
-
-        for (q, rec), (query_image, *target_images) in zip(enumerate(records), thread_map(images, range(len(records)))):
-            stream.set_time("frame", sequence=rec["frame"])
-            ids = rec["ids"]
-            if ids.shape[::-1] != tuple(query.size):  # logged at the working resolution, like the frames
-                ids = cv2.resize(ids, tuple(query.size), interpolation=cv2.INTER_NEAREST)
-            stream.log("query/image", query_image)
-            stream.log("query/label", rr.SegmentationImage(ids, opacity=0.5))
-            stream.log("query/boxes", _boxes(ids))
-            if proposals is not None:
-                stream.log("query/candidates", _candidates_at(candidates.get(rec["frame"], [])))
-                stream.log("query/candidates/clicks", _clicks_at(candidates.get(rec["frame"], [])))
-            for oid, obj in rec["objects"].items():
-                for k, mask in enumerate(obj.get("warped", [])):
-                    warped = rr.SegmentationImage(mask.astype(np.uint8) * oid, opacity=0.3)
-                    stream.log(f"query/warped/{oid}/{k}", warped)
-            for target, target_image in zip(targets, target_images):
-                fm = matched.matches[target][q]
-                frames = matched.frames[target]
-                stream.log(f"{target}/image", target_image)
-                src = np.zeros(frames.size[::-1], np.uint8)
-                for t in by_recording[target]:
-                    if fm.target in t.masks:
-                        src[t.masks[fm.target] & (src == 0)] = t.id
-                stream.log(f"{target}/masks", rr.SegmentationImage(src, opacity=0.5))
-                stream.log(f"metrics/per_frame/{target}_match_confidence", rr.Scalars(fm.confidence))
-                stream.log(f"metrics/inliers/{target}", rr.Scalars(fm.inliers))
-            stream.log("metrics/per_frame/label_area", rr.Scalars(float((ids > 0).mean())))
-            stream.log("metrics/per_frame/flags", rr.Scalars(len(rec["flags"])))
-        stream.flush()
-        stream.disconnect()
-    return Path(path)
+            stream.log("query/candidates", _candidates_at(candidates.get(rec["frame"], [])))
+            stream.log("query/candidates/clicks", _clicks_at(candidates.get(rec["frame"], [])))
+        for oid, obj in rec["objects"].items():
+            for k, mask in enumerate(obj.get("warped", [])):
+                warped = rr.SegmentationImage(mask.astype(np.uint8) * oid, opacity=0.3)
+                stream.log(f"query/warped/{oid}/{k}", warped)
+        for target, target_image in zip(targets, target_images):
+            fm = matched.matches[target][q]
+            frames = matched.frames[target]
+            stream.log(f"{target}/image", target_image)
+            src = np.zeros(frames.size[::-1], np.uint8)
+            for t in by_recording[target]:
+                if fm.target in t.masks:
+                    src[t.masks[fm.target] & (src == 0)] = t.id
+            stream.log(f"{target}/masks", rr.SegmentationImage(src, opacity=0.5))
+            stream.log(f"metrics/per_frame/{target}_match_confidence", rr.Scalars(fm.confidence))
+            stream.log(f"metrics/inliers/{target}", rr.Scalars(fm.inliers))
+        stream.log("metrics/per_frame/label_area", rr.Scalars(float((ids > 0).mean())))
+        stream.log("metrics/per_frame/flags", rr.Scalars(len(rec["flags"])))
 
 
 def _log_3d(stream, model, views=None) -> None:
@@ -192,9 +206,66 @@ def _log_3d(stream, model, views=None) -> None:
                                       resolution=[cam.width, cam.height], image_plane_distance=0.05), static=True)
 
 
-def spawn(path: Path) -> None:
-    """Open a recording in the Rerun viewer."""
-    import subprocess
-    import sys
+APP_ID = "vscd-annotator review"
+VIEWER_SETTINGS = USER_CACHE / "viewer"  # the viewer's config home: its analytics off
+LOCAL = "127.0.0.1"
+RRD_FOOTER = b"RRF2FOOT"  # a whole .rrd file ends with this and a 4-byte version
 
-    subprocess.Popen([sys.executable, "-m", "rerun", str(path)])
+
+def check_recording(path: Path) -> None:
+    """Refuse what is not a finished review recording: not a Rerun file, cut short (no footer: a killed or
+    broken-off copy), or another program's recording."""
+    from rerun.chunk import RrdReader
+
+    with open(path, "rb") as f:
+        magic = f.read(4)
+        f.seek(max(0, Path(path).stat().st_size - 12))
+        trailer = f.read(8)
+    if magic != b"RRF2":
+        raise InputError(f"{path}: not a Rerun recording; pass the --out folder of 'annotate pair' or its review.rrd")
+    if trailer != RRD_FOOTER:
+        raise InputError(f"{path}: an incomplete recording (cut short: no footer); run 'annotate pair' again to "
+                         "rewrite it")
+    try:
+        reader = RrdReader(path)
+        apps = {r.application_id for r in reader.recordings()}
+        for _ in reader.stream():  # read to the end: a truncated file fails here
+            pass
+    except (RuntimeError, ValueError, OSError) as e:
+        raise InputError(f"{path}: an unreadable or incomplete recording ({str(e).splitlines()[0][:160]}); run "
+                         "'annotate pair' again to rewrite it") from None
+    if APP_ID not in apps:
+        raise InputError(f"{path}: a recording of {', '.join(sorted(apps)) or 'nothing'}, not an 'annotate pair' "
+                         "review; pass the --out folder of 'annotate pair'")
+
+
+def _viewer_env() -> dict:
+    """The environment of the viewer we start: its own config home with Rerun's analytics disabled (they queue
+    usage events under the user's data folder otherwise)."""
+    env = dict(os.environ, XDG_CONFIG_HOME=str(VIEWER_SETTINGS))
+    if not (VIEWER_SETTINGS / "rerun" / "analytics.json").is_file():
+        VIEWER_SETTINGS.mkdir(parents=True, exist_ok=True)
+        subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], env=env, capture_output=True,
+                       check=False, timeout=60)
+    return env
+
+
+def spawn(path: Path, bind: str = LOCAL, wait_s: float = 3.0) -> None:
+    """Open a review recording in the Rerun viewer, its server on ``bind`` (this machine only by default); a
+    one-line error where no viewer can start (no display) or it stops at once."""
+    check_recording(path)
+    hint = f"open it where there is a screen with 'rerun {path}', or serve it to a browser with " \
+           f"'rerun --serve-web {path}'"
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise InputError(f"{path}: no display here (neither DISPLAY nor WAYLAND_DISPLAY is set) for the Rerun viewer; "
+                         f"{hint}")
+    viewer = subprocess.Popen([sys.executable, "-m", "rerun", str(path), "--bind", bind], env=_viewer_env(),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        status = viewer.wait(wait_s)
+    except subprocess.TimeoutExpired:  # still running: the viewer is up
+        viewer.stderr.close()
+        return
+    lines = [line.strip() for line in viewer.stderr.read().splitlines() if line.strip()]
+    why = lines[-1][:200] if lines else f"exit status {status}"
+    raise InputError(f"{path}: the Rerun viewer did not start ({why}); {hint}")

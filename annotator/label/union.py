@@ -31,7 +31,7 @@ from annotator.label import coco
 from annotator.label.tracks import ObjectTrack
 from annotator.metrics import iou
 from annotator.threads import thread_map
-from annotator.warps import auto, colmap
+from annotator.warps import WARPS, auto, colmap
 from annotator.warps.auto import ObjectWarp
 
 confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou": 0.5, "low_iou": 0.7,
@@ -39,7 +39,6 @@ confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou"
 # weak_matches: a query frame whose match is flagged (too few verified inliers for the whole frame) still
 # gets the object's warps, each with its own reliability checks, and the flag "weak match"; switch_gain (set
 # before measuring): how much better another mode's warps must agree to replace auto's disagreeing ones
-WARPS = ("auto", "homography", "colmap")
 COLMAP_MODES = ("colmap-hull", "colmap-plane")
 PER_SOURCE_MODES = ("homography-local", "homography-global", "colmap-plane")  # the hull is one for all sources
 UNMARKED = "not marked by VSCDNet"

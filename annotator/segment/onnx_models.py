@@ -173,9 +173,14 @@ class Sam1Onnx(OnnxSegmenter):
             raise InputError(f"{encoder_path}: encoder input '{self.encoder_input}' must be float32 [1,3,1024,1024] "
                              f"or [H,W,3] (--use-preprocess); found {dtype} {list(shape)}")
         self.preprocess_in_graph = len(shape) == 3
+        _check_shape(encoder_path, f"encoder input '{self.encoder_input}'", shape,
+                     (None, None, 3) if self.preprocess_in_graph else (1, 3, 1024, 1024))
+        dec_ins, _ = _signature(decoder)
+        self.channels = dec_ins["image_embeddings"][1][1]  # what the decoder reads (an int, or a free dimension)
+        _check_shape(encoder_path, "encoder output 'image_embeddings'", outs["image_embeddings"][1],
+                     (1, self.channels if isinstance(self.channels, int) else None, 64, 64))
         # A decoder that takes any embedding size (the bundled one, convolutional) runs on the window around a box;
         # SAM's own decoders fix the 64² grid.
-        dec_ins, _ = _signature(decoder)
         self.box_windows = not any(isinstance(d, int) for name in ("image_embeddings", "mask_input")
                                    for d in dec_ins[name][1][2:])
 
@@ -184,6 +189,9 @@ class Sam1Onnx(OnnxSegmenter):
         apply = self.transform.apply_image_unpadded if self.preprocess_in_graph else self.transform.apply_image
         x = apply(image)
         (emb,) = self.encoder.run(["image_embeddings"], {self.encoder_input: x})
+        if emb.ndim != 4 or (isinstance(self.channels, int) and emb.shape[1] != self.channels):
+            raise InputError(f"the segmenter's encoder gave image_embeddings {list(emb.shape)}; its decoder reads "
+                             f"[1,{self.channels},64,64]: pass an encoder and decoder exported together")
         return Embedding({"image_embeddings": emb.astype(np.float32)}, (h, w))
 
     def _window(self, box: np.ndarray | None, grid: tuple[int, int]) -> tuple[int, int, int, int]:
@@ -240,6 +248,7 @@ class Sam2Onnx(OnnxSegmenter):
         if "image" not in ins or not SAM2_ENCODER_OUTPUTS <= set(outs):
             raise InputError(f"{encoder_path}: a SAM2 encoder takes 'image' [1,3,1024,1024] and outputs "
                              f"{sorted(SAM2_ENCODER_OUTPUTS)}; found inputs {sorted(ins)}, outputs {sorted(outs)}")
+        _check_shape(encoder_path, "encoder input 'image'", ins["image"][1], (1, 3, 1024, 1024))
 
     def embed(self, image):
         h, w = image.shape[:2]
@@ -322,6 +331,17 @@ def _trained_here(folder: Path) -> bool:
     except (OSError, ValueError):
         return False
     return isinstance(card, dict) and "train_seeds" in card and "best_val_iou_mask0" in card
+
+
+def _check_shape(path: Path, what: str, shape: tuple, expected: tuple) -> None:
+    """A graph's declared shape against the one this adapter feeds or reads (None, or a free dimension in the
+    graph: any size): a wrong export is refused when loaded, not by onnxruntime in the middle of a run."""
+    ok = len(shape) == len(expected) and all(e is None or not isinstance(d, int) or d == e
+                                             for d, e in zip(shape, expected))
+    if not ok:
+        want = ",".join("N" if e is None else str(e) for e in expected)
+        raise InputError(f"{path}: {what} has shape {list(shape)}, expected [{want}]; export the model for this "
+                         "input (README: 'Segmenter')")
 
 
 def _check_dtypes(path: Path, ins: dict, names: set[str]) -> None:

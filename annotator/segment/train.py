@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from annotator.errors import InputError
+from annotator.errors import CACHE_ERRORS, InputError, warn
 from annotator.io.atomic import atomic_file, write_json
 from annotator.segment import data
 from annotator.segment.export import export, import_onnx
@@ -70,7 +70,10 @@ confs["smoke-tight"] = dict(confs["smoke"], fine_tune="decoder", outside_weight=
 def _frames(cache: Path, name: str, seed: int, pairs: int, preset: str, per_rec: int, progress: bool):
     path = cache / f"{name}_{preset}_{seed}_{pairs}_{per_rec}.npz"
     if path.is_file():
-        return data.load_frames(path)
+        try:
+            return data.load_frames(path)
+        except CACHE_ERRORS:  # truncated by a full disk or a broken copy: render again
+            warn(f"{path}: corrupt frame cache; rendering the frames again")
     frames = data.render_frames(seed, pairs, preset, per_rec, progress) if pairs else []
     if frames:
         with atomic_file(path) as tmp:

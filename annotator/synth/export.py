@@ -44,14 +44,16 @@ def generated_spaces(data_dir: Path) -> list[Space]:
     return spaces
 
 
-def labelled_space(labels_dir: Path) -> Space:
-    """The labels ``annotate pair`` wrote (their labels.json names the recordings)."""
+def labelled_space(labels_dir: Path, reference: Path | None = None, query: Path | None = None,
+                   roots: list[Path] = ()) -> Space:
+    """The labels ``annotate pair`` wrote, with the recordings they were made from (``LabelSet.recording``: given,
+    or named by labels.json where that is trusted; checked by fingerprint)."""
     labels = LabelSet.open(labels_dir)
-    index = labels.index
-    if not index.get("reference") or not index.get("query"):
+    if reference is None and not labels.index.get("reference"):
         raise InputError(f"{labels_dir}: these labels name no reference recording; the paper's layout needs one "
-                         "(run annotate pair with --ref)")
-    return Space(Path(labels_dir).resolve().parent.name, Path(index["reference"]), Path(index["query"]), labels)
+                         "(run annotate pair with --ref, or pass --ref)")
+    return Space(Path(labels_dir).resolve().parent.name, labels.recording("reference", reference, roots),
+                 labels.recording("query", query, roots), labels)
 
 
 def main(spaces: list[Space], out_root: Path, split: str = "test", progress: bool = True,

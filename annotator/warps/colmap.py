@@ -33,6 +33,7 @@ from annotator.ingest import FrameSet, keyframe_indices, keyframes_within
 from annotator.matching import match
 from annotator.matching.features import FeatureSet
 from annotator.matching.retrieval import RetrievalIndex
+from annotator.signals import import_pycolmap
 from annotator.warps.homography import Warp
 
 confs = {"default": {"keyframes": 40, "temporal_window": 3, "cross_top_k": 5, "min_pose_inliers": 15,
@@ -85,7 +86,7 @@ def reconstruct(conf: dict, m: Inputs, out: Path, intrinsics: PinholeCamera | No
     Deterministic for the same inputs (seeded RANSAC and mapper, one mapper thread); the cache is
     keyed on the settings, the intrinsics and every recording's feature cache. COLMAP's own log
     lines are shown only when ``verbose``."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     work = Path(out) / "colmap"
     key = {"conf": conf, "intrinsics": intrinsics.to_dict() if intrinsics else None,
@@ -109,7 +110,7 @@ def reconstruct(conf: dict, m: Inputs, out: Path, intrinsics: PinholeCamera | No
 
 
 def _reconstruct(conf: dict, m: Inputs, work: Path, intrinsics: PinholeCamera | None) -> Model3D:
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     shutil.rmtree(work, ignore_errors=True)  # a folder of this run's own temporary output
     (work / "images").mkdir(parents=True)
@@ -238,7 +239,7 @@ def correspondences(model: Model3D, descriptors: np.ndarray,
 
 def pinhole_camera(camera: PinholeCamera):
     """The pycolmap PINHOLE camera of ``camera`` (COLMAP's pixel convention)."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     cx, cy = opencv_to_colmap_pixels([camera.cx, camera.cy])
     return pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height,
@@ -249,7 +250,7 @@ def absolute_pose(camera, keypoints: np.ndarray, points: np.ndarray,
                   min_inliers: int) -> tuple[np.ndarray, np.ndarray] | None:
     """A frame's cam_from_world (4 × 4) from its keypoints (OpenCV pixels) and their 3-D points — RANSAC PnP,
     then refinement (pycolmap; ``camera`` a pycolmap camera) — and the inlier mask; None below ``min_inliers``."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     if len(keypoints) < min_inliers:
         return None

@@ -32,6 +32,7 @@ from annotator.io.atomic import atomic_file
 from annotator.matching import chain
 from annotator.matching.features import FeatureSet
 from annotator.matching.retrieval import RetrievalIndex
+from annotator.signals import import_pycolmap
 from annotator.warps import colmap
 from annotator.warps.colmap import Model3D
 
@@ -138,7 +139,7 @@ def _register(conf: dict, model: Model3D, keyframes: list[int], features: Featur
               model_features: dict[str, FeatureSet], descriptors: dict[int, np.ndarray],
               retrieval: RetrievalIndex) -> dict[int, np.ndarray]:
     """Each keyframe's pose against the points its ``top_k`` most similar reconstructed keyframes observe."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     pycolmap.set_random_seed(0)  # RANSAC: the same poses for the same inputs
     known = [(rec, f) for rec in sorted(model.poses) if rec in model_features for f in sorted(model.poses[rec])

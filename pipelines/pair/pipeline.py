@@ -16,8 +16,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from annotator.errors import InputError
 from annotator.geometry import PinholeCamera
-from annotator.io.atomic import write_json
+from annotator.io.atomic import claim_entries, write_json
 from annotator.io.pairs import read_meta
 from annotator.io.recording import fingerprint, open_recording
 from annotator.label import prompts as prompts_file
@@ -28,6 +29,7 @@ from annotator.matching import chain
 from annotator.warps import colmap, coverage
 
 SUMMARY = "summary.json"
+OUTPUTS = ("labels", "review.rrd", SUMMARY, "work")  # what a run writes into its --out folder
 confs = {"default": {"chain": "default", "colmap": "default", "coverage": "default", "propagate": "default",
                      "proposals": "vscdnet", "union": "default"}}
 
@@ -85,6 +87,11 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
     given = {name: (rec.num_frames, rec.size) for name, rec in
              ((name, open_recording(path)) for name, path in recordings.items())}
     prompts = prompts_file.load(inputs.prompts, given) if inputs.prompts else prompts_file.Prompts()  # before any work
+    if fingerprint(inputs.auxiliary) == fingerprint(inputs.query):
+        raise InputError(f"{inputs.auxiliary}: the auxiliary recording is the query itself; it must show every object "
+                         "of both visits (the disappeared ones too) on a path like the query's: give that recording "
+                         "as --aux (or the reference, where no auxiliary video was recorded)")
+    claim_entries(out, "pair", list(OUTPUTS), force)  # the inputs are checked; before any work
     given_recordings = dict(recordings)
     if not any(o.recording == "reference" for o in prompts.objects):  # matched only when an object is found there
         recordings.pop("reference", None)
@@ -125,7 +132,8 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
     extra = {"query": str(inputs.query.resolve()), "query_fingerprint": fingerprint(inputs.query),
              "query_frames": given["query"][0],
              "reference": str(inputs.reference.resolve()) if inputs.reference else None,
-             "auxiliary": str(inputs.auxiliary.resolve()),
+             "reference_fingerprint": fingerprint(inputs.reference) if inputs.reference else None,
+             "auxiliary": str(inputs.auxiliary.resolve()), "auxiliary_fingerprint": fingerprint(inputs.auxiliary),
              "prompts": str(inputs.prompts) if inputs.prompts else None, "mask_source": source.name,
              "warp": inputs.warp, "no_change_frames": sorted(prompts.no_change_frames),
              "proposals": source.record() if isinstance(source, proposals.ProposalSource) else None}
