@@ -121,6 +121,19 @@ def test_pair_never_replaces_a_users_files_or_writes_into_another_commands_outpu
     _one_line_error(capsys.readouterr().err, "annotate predict")
     assert sorted(p.relative_to(pred) for p in pred.rglob("*")) == before
 
+    matched = tmp_path / "matched"  # annotate match: its stage folders, likewise
+    (matched / "matches").mkdir(parents=True)
+    (matched / "matches" / "query_to_target.json").write_text("mine")
+    match = ["-q", "match", "--query", str(tiny_pair / "query.mp4"), "--target", str(tiny_pair / "auxiliary.mp4"),
+             "--json", "--out", str(matched)]
+    assert cli(match) == 2
+    _one_line_error(capsys.readouterr().err, "matches", "--force")
+    assert (matched / "matches" / "query_to_target.json").read_text() == "mine"
+    (matched / "matches" / "query_to_target.json").unlink()
+    (matched / "matches").rmdir()
+    assert cli(match) == 0 and cli(match) == 0  # its own output: rerun
+    capsys.readouterr()
+
     theirs = tmp_path / "theirs"
     theirs.mkdir()
     (theirs / "summary.json").write_text("{}")

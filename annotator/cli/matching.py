@@ -10,10 +10,12 @@ from annotator.cli import options as opt
 
 def cmd_match(args) -> None:
     from annotator.geometry import PinholeCamera
+    from annotator.io.atomic import claim_entries
     from annotator.matching import chain
     from annotator.warps import colmap
 
     opt.check_output(args.out, [args.query, args.target])
+    claim_entries(args.out, "match", ["frames", "features", "retrieval", "matches", "colmap"], args.force)
     conf = dict(chain.confs["default"], ingest=dict(chain.confs["default"]["ingest"], max_side=args.max_side))
     m = chain.main(conf, {"query": args.query, "target": args.target}, args.out, targets=("target",),
                       progress=not args.quiet)
@@ -66,6 +68,7 @@ def add_commands(sub, evaluate, bench) -> None:
     p.add_argument("--intrinsics", type=opt.intrinsics, metavar="FX,FY,CX,CY",
                    help="pinhole intrinsics at the source resolution (OpenCV pixels); else COLMAP estimates them")
     opt.add_json(p)
+    opt.add_force(p)
     p.set_defaults(func=cmd_match)
 
     e = evaluate.add_parser("matching", help="frame matching accuracy and warp IoU on generated pairs")
