@@ -93,6 +93,23 @@ def test_a_full_disk_is_one_line_naming_the_disk_never_a_hang(tiny_pair, tmp_pat
     assert any("/labels/" in f for f in failed_on) and any("review.rrd" in f for f in failed_on), failed_on
 
 
+def test_a_reconstruction_that_cannot_fit_is_refused_before_colmap_starts(tiny_pair, tmp_path, capsys, monkeypatch):
+    """COLMAP aborts the whole process where it cannot write its database: the space is checked before."""
+    from collections import namedtuple
+
+    from annotator.warps import colmap
+
+    real = shutil.disk_usage
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(colmap.shutil, "disk_usage", lambda p: usage(real(p).total, real(p).total, 1 << 20))
+    out = tmp_path / "m"
+    assert cli(["-q", "match", "--query", str(tiny_pair / "query.mp4"), "--target", str(tiny_pair / "auxiliary.mp4"),
+                "--reconstruct", "--json", "--out", str(out)]) == 1
+    _one_line_error(capsys.readouterr().err, str(out / "colmap"), "no space left on the device",
+                    "the reconstruction needs about")
+    assert not (out / "colmap").exists() and not list(out.glob(".colmap*"))
+
+
 # 2. a user's files in --out ----------------------------------------------------------------------
 
 def test_pair_never_replaces_a_users_files_or_writes_into_another_commands_output(tiny_pair, tmp_path, capsys):

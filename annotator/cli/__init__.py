@@ -44,7 +44,8 @@ def _os_error(e: OSError) -> str:
     path = atomic.final_path(e.filename) if e.filename else "output"
     if e.errno == errno.ENOSPC:
         disk = f" ({atomic.mount_point(e.filename)})" if e.filename else ""
-        return f"{path}: no space left on the device{disk}; free some space (or write elsewhere) and rerun"
+        need = f": {e.strerror}" if e.strerror and e.strerror != os.strerror(errno.ENOSPC) else ""
+        return f"{path}: no space left on the device{disk}{need}; free some space (or write elsewhere) and rerun"
     if isinstance(e, PermissionError):
         return f"{path}: permission denied; make it readable/writable for you or choose another path"
     return f"{path}: {e.strerror or e}; check the path and rerun"

@@ -156,7 +156,8 @@ def disk_full_error(e: OSError, path: Path | str) -> OSError:
             full = shutil.disk_usage(mount_point(path)).free < FULL_BELOW
     if not full:
         return e
-    return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(final_path(e.filename or path)))
+    why = e.strerror if e.errno == errno.ENOSPC and e.strerror else os.strerror(errno.ENOSPC)
+    return OSError(errno.ENOSPC, why, str(final_path(e.filename or path)))
 
 
 _terminated = threading.Event()

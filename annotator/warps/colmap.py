@@ -17,6 +17,7 @@ Object warps:
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -28,7 +29,7 @@ import numpy as np
 
 from annotator.errors import CACHE_ERRORS, warn
 from annotator.geometry import PinholeCamera, colmap_to_opencv_pixels, opencv_to_colmap_pixels, project
-from annotator.io.atomic import atomic_dir, write_json
+from annotator.io.atomic import atomic_dir, mount_point, write_json
 from annotator.ingest import FrameSet, keyframe_indices, keyframes_within
 from annotator.matching import match
 from annotator.matching.features import FeatureSet
@@ -98,6 +99,7 @@ def reconstruct(conf: dict, m: Inputs, out: Path, intrinsics: PinholeCamera | No
         except CACHE_ERRORS:
             warn(f"{work}: corrupt reconstruction cache; reconstructing again")
     pycolmap.logging.minloglevel = 0 if verbose else 2
+    _check_space(m, work)
     with atomic_dir(work, "colmap") as tmp:
         model = _reconstruct(conf, m, tmp / "run", intrinsics)
         if not model.ok:
@@ -107,6 +109,16 @@ def reconstruct(conf: dict, m: Inputs, out: Path, intrinsics: PinholeCamera | No
                                                           f"{retry.reason}")
         _save(tmp, model, key)
     return model
+
+
+def _check_space(m: Inputs, work: Path) -> None:
+    """COLMAP aborts the whole process (a native stack dump) where its database or model cannot be written, so a
+    full disk is told before it starts: it needs less than half the features' size (the example: 2.2 MB of model
+    and database beside 10 MB of features), plus 4 MiB."""
+    need = sum(f.keypoints_all.nbytes + f.descriptors_all.nbytes for f in m.features.values()) // 2 + (4 << 20)
+    disk = mount_point(work)
+    if shutil.disk_usage(disk).free < need:
+        raise OSError(errno.ENOSPC, f"the reconstruction needs about {need >> 20} MiB", str(work))
 
 
 def _reconstruct(conf: dict, m: Inputs, work: Path, intrinsics: PinholeCamera | None) -> Model3D:
