@@ -86,6 +86,10 @@ def read_manifest(manifest: Path) -> dict:
         jobs[name] = pipeline.Inputs(paths["query"], paths["aux"], paths["ref"], paths["prompts"],
                                      segmenter if segmenter == "bundled" else str(manifest.parent / segmenter),
                                      warp, intrinsics, sampling, proposals=proposals)
+        try:
+            pipeline.check_auxiliary(jobs[name])
+        except InputError as e:
+            raise InputError(f"{where}: {e}") from None
     return jobs
 
 

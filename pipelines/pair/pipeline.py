@@ -70,6 +70,15 @@ class Inputs:
                    intrinsics=[camera[k] for k in ("fx", "fy", "cx", "cy")], **kwargs)
 
 
+def check_auxiliary(inputs: Inputs) -> None:
+    """Refuse an auxiliary recording that is the query itself (by content): a disappeared object has no pixels in the
+    query, so it would be segmented there as nothing, or come out as appeared."""
+    if fingerprint(inputs.auxiliary) == fingerprint(inputs.query):
+        raise InputError(f"{inputs.auxiliary}: the auxiliary recording is the query itself; it must show every object "
+                         "of both visits (the disappeared ones too) on a path like the query's: give that recording "
+                         "as --aux (or the reference, where no auxiliary video was recorded)")
+
+
 @dataclass
 class Result:
     summary: dict  # what the command prints (JSON-ready)
@@ -87,10 +96,7 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
     given = {name: (rec.num_frames, rec.size) for name, rec in
              ((name, open_recording(path)) for name, path in recordings.items())}
     prompts = prompts_file.load(inputs.prompts, given) if inputs.prompts else prompts_file.Prompts()  # before any work
-    if fingerprint(inputs.auxiliary) == fingerprint(inputs.query):
-        raise InputError(f"{inputs.auxiliary}: the auxiliary recording is the query itself; it must show every object "
-                         "of both visits (the disappeared ones too) on a path like the query's: give that recording "
-                         "as --aux (or the reference, where no auxiliary video was recorded)")
+    check_auxiliary(inputs)
     claim_entries(out, "pair", list(OUTPUTS), force)  # the inputs are checked; before any work
     given_recordings = dict(recordings)
     if not any(o.recording == "reference" for o in prompts.objects):  # matched only when an object is found there
