@@ -248,9 +248,11 @@ def test_sigterm_during_a_batch_writes_the_table_of_what_finished(tiny_pair, tmp
 
 
 def test_ctrl_c_while_a_commands_help_loads_is_one_line():
-    proc = subprocess.Popen([sys.executable, "-m", "annotator.cli", "train", "model", "--help"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.0)  # the help lists the training confs: it imports torch (seconds)
+    run = "import sys; from annotator.cli import main; print('ready', flush=True); sys.exit(main(['train', 'model', " \
+          "'--help']))"
+    proc = subprocess.Popen([sys.executable, "-c", run], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(0.3)  # the help lists the training confs: it imports torch (seconds)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

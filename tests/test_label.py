@@ -249,3 +249,24 @@ def test_the_appearance_guard_tells_another_object():
     same = cv2.compareHist(appearance(red, mask), appearance(red[::-1], mask), cv2.HISTCMP_BHATTACHARYYA)
     other = cv2.compareHist(appearance(red, mask), appearance(blue, mask), cv2.HISTCMP_BHATTACHARYYA)
     assert same < 0.2 and other > 0.65  # the default stop is 0.65
+
+
+def test_the_pipelines_reconstruction_conf_reaches_the_disappeared_objects_warps(tmp_path, monkeypatch):
+    """Every setting of a stage comes through the pipeline's conf: a colmap conf named there is the one the
+    union's 3-D warps read (not the module's default)."""
+    from annotator.eval.labels import write_oracle_prompts
+    from annotator.synth import generate
+    from annotator.warps import auto, colmap
+    from pipelines.pair import pipeline
+
+    (pair,) = generate.main(generate.make_conf("default", frames=[8, 10], size=[96, 72], changes=[2, 2]),
+                            tmp_path / "data", pairs=1, seed=13, progress=False)
+    write_oracle_prompts(pair)
+    assert "disappeared" in {o["kind"] for o in json.loads((pair / "prompts.json").read_text())["objects"]}
+    seen, real = [], auto.object_warps
+    monkeypatch.setattr(auto, "object_warps", lambda conf, *a: (seen.append(conf), real(conf, *a))[1])
+    monkeypatch.setitem(colmap.confs, "probe", dict(colmap.confs["default"], hull_frames=5))
+    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=pair / "prompts.json", warp="homography",
+                                                proposals=False)
+    pipeline.main(dict(pipeline.confs["default"], colmap="probe"), inputs, tmp_path / "run", progress=False)
+    assert seen and all(c is colmap.confs["probe"] for c in seen)

@@ -21,7 +21,8 @@ from annotator.warps.homography import global_warp, warp_image, warp_mask
 from vscd_model.postprocess import remove_small_regions
 
 confs = {"default": {"window": 9, "texture_std": 6.0, "threshold": 1.0, "min_area": 0.002, "open_px": 5,
-                     "residual_sigmas": 6.0}}
+                     "residual_sigmas": 6.0, "features": features.confs["rootsift"],
+                     "retrieval": retrieval.confs["vlad64"], "match": match.confs["mnn-ratio"]}}
 
 
 @dataclass
@@ -72,11 +73,11 @@ class ImageDifferenceBaseline:
         self.conf = dict(confs["default"], **(conf or {}))
 
     def predict(self, ref_frames: list[np.ndarray], query_frames: list[np.ndarray]) -> list[BaselineFrame]:
-        conf, fconf = self.conf, features.confs["rootsift"]
+        conf, fconf = self.conf, self.conf["features"]
         ref_f = [features.extract(fconf, f) for f in ref_frames]
         q_f = [features.extract(fconf, f) for f in query_frames]
         sets = [_feature_set(ref_f), _feature_set(q_f)]
-        vocab = retrieval.Vocabulary.learn(retrieval.confs["vlad64"], sets)
+        vocab = retrieval.Vocabulary.learn(conf["retrieval"], sets)
         g_ref, g_q = (retrieval.global_descriptors(vocab, s) for s in sets)
         top1, _ = retrieval.top_k(g_q, g_ref, 1)
         H, W = query_frames[0].shape[:2]
@@ -84,7 +85,7 @@ class ImageDifferenceBaseline:
         for t, q in enumerate(query_frames):
             s = int(top1[t, 0])
             (kr, dr), (kq, dq) = ref_f[s], q_f[t]
-            m = match.match_descriptors(match.confs["mnn-ratio"], dr, dq)
+            m = match.match_descriptors(conf["match"], dr, dq)
             warp = global_warp(kr, kq, m, (W, H))
             if not warp.reliable:
                 out.append(BaselineFrame(np.zeros((H, W), bool), np.zeros((H, W), np.float32), s, warp.reason))

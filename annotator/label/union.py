@@ -35,10 +35,11 @@ from annotator.warps import WARPS, auto, colmap
 from annotator.warps.auto import ObjectWarp
 
 confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou": 0.5, "low_iou": 0.7,
-                     "weak_matches": True, "switch_gain": 0.1}}
+                     "weak_matches": True, "switch_gain": 0.1, "colmap": colmap.confs["default"]}}
 # weak_matches: a query frame whose match is flagged (too few verified inliers for the whole frame) still
 # gets the object's warps, each with its own reliability checks, and the flag "weak match"; switch_gain (set
-# before measuring): how much better another mode's warps must agree to replace auto's disagreeing ones
+# before measuring): how much better another mode's warps must agree to replace auto's disagreeing ones; colmap: the
+# reconstruction's settings the 3-D warps read (the pipeline passes the conf it reconstructed with)
 COLMAP_MODES = ("colmap-hull", "colmap-plane")
 PER_SOURCE_MODES = ("homography-local", "homography-global", "colmap-plane")  # the hull is one for all sources
 UNMARKED = "not marked by VSCDNet"
@@ -109,7 +110,7 @@ class _Disappeared:
         every = []
         for j in sources:
             verified = self.inputs.matched.verifiers[track.recording](q, j)
-            every.append(auto.object_warps(colmap.confs["default"], self.features.keypoints(j),
+            every.append(auto.object_warps(conf["colmap"], self.features.keypoints(j),
                                            self.query_features.keypoints(q), verified.matches[:, ::-1], j,
                                            track.masks[j], q, self.size, self.model, track.recording, self.views))
         chosen = agreeing_warps(conf, [_pick(w, conf["warp"]) for w in every], every)

@@ -37,7 +37,8 @@ from annotator.matching.retrieval import RetrievalIndex
 from annotator.signals import import_pycolmap
 from annotator.warps.homography import Warp
 
-confs = {"default": {"keyframes": 40, "temporal_window": 3, "cross_top_k": 5, "min_pose_inliers": 15,
+confs = {"default": {"match": match.confs["mnn-ratio"], "keyframes": 40, "temporal_window": 3, "cross_top_k": 5,
+                     "min_pose_inliers": 15,
                      "min_registered": 0.3, "plane_min_points": 6, "support_px": 12, "hull_grid": 40,
                      "hull_frames": 8, "hull_margin": 0.5}}
 
@@ -151,7 +152,7 @@ def _reconstruct(conf: dict, m: Inputs, work: Path, intrinsics: PinholeCamera | 
     pairs = _pair_list(conf, m, names)
     for a, b in pairs:
         (ra, ia), (rb, ib) = names[a], names[b]
-        mm = match.match_descriptors(match.confs["mnn-ratio"], m.features[ra].descriptors(ia),
+        mm = match.match_descriptors(conf["match"], m.features[ra].descriptors(ia),
                                      m.features[rb].descriptors(ib))
         db.write_matches(ids[a], ids[b], mm.astype(np.uint32))
     db.close()
@@ -234,16 +235,17 @@ def _convert(rec_model, names: dict[str, tuple[str, int]], m: Inputs) -> Model3D
     return model
 
 
-def correspondences(model: Model3D, descriptors: np.ndarray,
+def correspondences(match_conf: dict, model: Model3D, descriptors: np.ndarray,
                     observed: list[tuple[str, int, FeatureSet]]) -> tuple[np.ndarray, np.ndarray]:
-    """(keypoint index, 3-D point index) pairs of one frame: its ``descriptors`` matched to those of the keypoints
-    through which each of ``observed`` (recording, frame, that recording's features) sees the model's points."""
+    """(keypoint index, 3-D point index) pairs of one frame: its ``descriptors`` matched (``match_conf``) to those of
+    the keypoints through which each of ``observed`` (recording, frame, that recording's features) sees the model's
+    points."""
     kp_ids, pt_ids = [np.zeros(0, int)], [np.zeros(0, int)]
     for rec, f, feats in observed:
         kp, pt = model.observations.get((rec, f), (np.zeros(0, int), np.zeros(0, int)))
         if len(kp) == 0:
             continue
-        mm = match.match_descriptors(match.confs["mnn-ratio"], descriptors, feats.descriptors(f)[kp])
+        mm = match.match_descriptors(match_conf, descriptors, feats.descriptors(f)[kp])
         kp_ids.append(mm[:, 0])
         pt_ids.append(pt[mm[:, 1]])
     return np.concatenate(kp_ids), np.concatenate(pt_ids)
@@ -286,7 +288,8 @@ def _register_remaining(conf: dict, rec_model, model: Model3D, m: Inputs) -> Non
             if i in model.poses[rec]:
                 continue
             near = sorted(keys, key=lambda k: abs(k - i))[:2]
-            kp_ids, pt_ids = correspondences(model, feats.descriptors(i), [(rec, k, feats) for k in near])
+            kp_ids, pt_ids = correspondences(conf["match"], model, feats.descriptors(i),
+                                             [(rec, k, feats) for k in near])
             found = absolute_pose(cam, feats.keypoints(i)[kp_ids], model.points[pt_ids], conf["min_pose_inliers"])
             if found is None:
                 continue

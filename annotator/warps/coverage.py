@@ -29,14 +29,15 @@ from annotator.errors import CACHE_ERRORS
 from annotator.geometry import project
 from annotator.ingest import keyframes_within
 from annotator.io.atomic import atomic_file
-from annotator.matching import chain
+from annotator.matching import chain, match
 from annotator.matching.features import FeatureSet
 from annotator.matching.retrieval import RetrievalIndex
 from annotator.signals import import_pycolmap
 from annotator.warps import colmap
 from annotator.warps.colmap import Model3D
 
-confs = {"default": {"keyframes": 40, "top_k": 5, "min_inliers": 30, "min_registered": 0.75, "min_share": 0.5}}
+confs = {"default": {"keyframes": 40, "top_k": 5, "min_inliers": 30, "min_registered": 0.75, "min_share": 0.5,
+                     "match": match.confs["mnn-ratio"]}}
 # min_inliers 30 (twice the reconstruction's own 15): cross-recording poses rest on fewer, wider-baseline
 # matches; min_registered 0.75: with a quarter of the reference's views unknown, "no registered view sees it"
 # no longer means "the reference never shows it"; min_share 0.5: a majority of the object's points in one
@@ -151,8 +152,8 @@ def _register(conf: dict, model: Model3D, keyframes: list[int], features: Featur
     poses = {}
     for i in keyframes:
         nearest = [known[k] for k in np.argsort(-(database @ descriptors[i]))[:conf["top_k"]]]
-        kp_ids, pt_ids = colmap.correspondences(model, features.descriptors(i),
-                                                [(rec, f, model_features[rec]) for rec, f in nearest])
+        kp_ids, pt_ids = colmap.correspondences(conf["match"], model, features.descriptors(i),
+                                                 [(rec, f, model_features[rec]) for rec, f in nearest])
         found = colmap.absolute_pose(cam, features.keypoints(i)[kp_ids], model.points[pt_ids], conf["min_inliers"])
         if found is not None:
             poses[i] = found[0]

@@ -143,9 +143,9 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
              "prompts": str(inputs.prompts) if inputs.prompts else None, "mask_source": source.name,
              "warp": inputs.warp, "no_change_frames": sorted(prompts.no_change_frames),
              "proposals": source.record() if isinstance(source, proposals.ProposalSource) else None}
-    labels, records = union.main(dict(union.confs[conf["union"]], warp=inputs.warp),
-                                 union.Inputs(matched, model, tracks, prompts.no_change_frames,
-                                              f"annotate pair ({source.name})", extra), out, force)
+    union_conf = dict(union.confs[conf["union"]], warp=inputs.warp, colmap=colmap.confs[conf["colmap"]])
+    labels, records = union.main(union_conf, union.Inputs(matched, model, tracks, prompts.no_change_frames,
+                                                          f"annotate pair ({source.name})", extra), out, force)
     lap("union")
     rrd = review.write(out / "review.rrd", matched, model, tracks, records, extra["proposals"], views)
     lap("review")
