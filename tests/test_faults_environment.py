@@ -247,16 +247,17 @@ def test_sigterm_during_a_batch_writes_the_table_of_what_finished(tiny_pair, tmp
     assert not any(p.name.startswith("vscd-ray-") for p in temp.iterdir())  # removed at exit
 
 
-def test_ctrl_c_while_a_commands_help_loads_is_one_line():
-    run = "import sys; from annotator.cli import main; print('ready', flush=True); sys.exit(main(['train', 'model', " \
-          "'--help']))"
-    proc = subprocess.Popen([sys.executable, "-c", run], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().strip() == "ready"
-    time.sleep(0.3)  # the help lists the training confs: it imports torch (seconds)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    _one_line_error(err, "interrupted")
+def test_ctrl_c_while_a_commands_help_loads_is_one_line(monkeypatch, capsys):
+    """Ctrl-C while the parser is built or a command's help imports what it lists (``train model --help``: torch,
+    seconds), made deterministic: the interrupt is raised where the help formats its choices."""
+    import annotator.cli.options as options
+
+    def interrupted(self):
+        raise KeyboardInterrupt()
+
+    monkeypatch.setattr(options.ConfNames, "_load", interrupted)
+    assert cli(["train", "model", "--help"]) == 130
+    _one_line_error(capsys.readouterr().err, "interrupted")
 
 
 # 5. the tracebacks that were left --------------------------------------------------------------
