@@ -275,6 +275,11 @@ def test_an_encoder_with_the_right_names_and_a_wrong_shape_is_refused_when_loade
         load_segmenter(model)
     assert cli(["-q", "eval", "segmenter", "--model", str(model), "--pairs", "1"]) == 2
     _one_line_error(capsys.readouterr().err, "sam_encoder.onnx", "expected [1,3,1024,1024]")
+    pair = Path(__file__).parent.parent / "examples" / "pair_0000"
+    assert cli(["-q", "pair", "--query", str(pair / "query.mp4"), "--aux", str(pair / "auxiliary.mp4"),
+                "--segmenter", str(model), "--out", str(tmp_path / "run")]) == 2
+    _one_line_error(capsys.readouterr().err, "sam_encoder.onnx", "has shape")
+    assert not (tmp_path / "run").exists()  # refused before any work
 
 
 def test_a_ray_client_address_without_ray_client_says_what_to_install(monkeypatch):

@@ -15,6 +15,10 @@ def cmd_pair(args) -> None:
     opt.check_output(args.out, [args.ref, args.query, args.aux, args.prompts])
     if args.segmenter != "bundled" and not Path(args.segmenter).exists():
         raise InputError(f"{args.segmenter}: no such segmenter; pass 'bundled' or your ONNX export's folder or file")
+    if args.segmenter != "bundled":  # its graphs checked before any work (the job loads it after matching)
+        from annotator.segment import load_segmenter
+
+        load_segmenter(args.segmenter)
     sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
     inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.warp, args.intrinsics,
                              sampling, proposals=not args.no_proposals, restrict_masks=not args.unrestricted_masks,
