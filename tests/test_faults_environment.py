@@ -342,6 +342,9 @@ def test_review_opens_only_a_whole_review_recording_and_says_when_no_viewer_star
     cut.write_bytes(rrd.read_bytes()[: rrd.stat().st_size // 2])
     text = tmp_path / "notes.rrd"
     text.write_text("not a recording")
+    from annotator.label import review
+
+    monkeypatch.setattr(review, "VIEWER_SETTINGS", tmp_path / "viewer")  # not the user's own cache
     monkeypatch.setenv("DISPLAY", ":97")  # a display that is not there: no viewer can start
     for path, needle in ((cut, "incomplete"), (text, "not a Rerun recording"),
                          (tiny_pair / "query.mp4", "not a Rerun recording")):
