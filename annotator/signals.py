@@ -9,6 +9,8 @@ import contextlib
 import signal
 import threading
 
+from annotator.io import atomic
+
 
 @contextlib.contextmanager
 def kept_sigterm():
@@ -51,8 +53,6 @@ class Deferred:
 
     def check(self) -> None:
         if self.caught == signal.SIGTERM:
-            from annotator.io import atomic
-
             atomic.terminate()
         if self.caught == signal.SIGINT:
             raise KeyboardInterrupt()

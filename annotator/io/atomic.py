@@ -195,6 +195,21 @@ def _commit_allowed() -> None:
 
 
 @contextlib.contextmanager
+def _discarded_on_error(final: Path, discard):
+    """Run ``discard`` (remove the temporary) when the block fails, and re-raise; a failed write as the user should
+    hear it (``disk_full_error``, judged before the clean-up frees the space)."""
+    try:
+        yield
+    except OSError as e:
+        error = disk_full_error(e, final)
+        discard()
+        raise error from None
+    except BaseException:
+        discard()
+        raise
+
+
+@contextlib.contextmanager
 def atomic_dir(final: Path, kind: str, force: bool = False):
     """Yield a temporary sibling folder; on success it replaces ``final`` and carries a manifest
     of ``kind``. An existing ``final`` that ``kind`` did not write is refused unless ``force``."""
@@ -205,17 +220,10 @@ def atomic_dir(final: Path, kind: str, force: bool = False):
     tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()  # not mkdtemp: the folder gets the user's umask, not mode 0700
-    try:
+    with _discarded_on_error(final, lambda: shutil.rmtree(tmp, ignore_errors=True)):
         yield tmp
         write_manifest(tmp, kind)
         _commit_allowed()
-    except OSError as e:
-        error = disk_full_error(e, final)  # before the clean-up frees the space
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise error from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     if final.exists():
         old = _tmp_name(final, "old")
         shutil.rmtree(old, ignore_errors=True)
@@ -232,16 +240,9 @@ def atomic_file(path: Path):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_name(path)
-    try:
+    with _discarded_on_error(path, lambda: tmp.unlink(missing_ok=True)):
         yield tmp
         _commit_allowed()
-    except OSError as e:
-        error = disk_full_error(e, path)  # before the clean-up frees the space
-        tmp.unlink(missing_ok=True)
-        raise error from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     os.replace(tmp, path)
 
 

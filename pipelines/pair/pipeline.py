@@ -14,6 +14,7 @@ import json
 import re
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 from annotator.errors import InputError
@@ -49,6 +50,13 @@ class Inputs:
     refine_masks: bool = True  # move the masks' boundaries to the image's edges (segment.refine)
     source: MaskSource | None = None  # instead of prompts and proposals (e.g. the exact ground truth)
 
+    @cached_property
+    def fingerprints(self) -> dict[str, str | None]:
+        """Each recording's content fingerprint (``recording.fingerprint``), read once for the key, the checks and
+        labels.json."""
+        return {name: None if getattr(self, name) is None else fingerprint(getattr(self, name))
+                for name in ("query", "auxiliary", "reference")}
+
     def key(self) -> str:
         """Identifies what a run of these inputs produces: the recordings' content, the prompts and the options."""
         parts = {"segmenter": self.segmenter, "warp": self.warp, "intrinsics": self.intrinsics,
@@ -57,7 +65,7 @@ class Inputs:
                  "prompts": hashlib.sha1(Path(self.prompts).read_bytes()).hexdigest() if self.prompts else None}
         for name in ("query", "auxiliary", "reference"):
             path = getattr(self, name)
-            parts[name] = None if path is None else [str(Path(path).resolve()), fingerprint(path)]
+            parts[name] = None if path is None else [str(Path(path).resolve()), self.fingerprints[name]]
         return hashlib.sha1(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
     @classmethod
@@ -73,7 +81,7 @@ class Inputs:
 def check_auxiliary(inputs: Inputs) -> None:
     """Refuse an auxiliary recording that is the query itself (by content): a disappeared object has no pixels in the
     query, so it would be segmented there as nothing, or come out as appeared."""
-    if fingerprint(inputs.auxiliary) == fingerprint(inputs.query):
+    if inputs.fingerprints["auxiliary"] == inputs.fingerprints["query"]:
         raise InputError(f"{inputs.auxiliary}: the auxiliary recording is the query itself; it must show every object "
                          "of both visits (the disappeared ones too) on a path like the query's: give that recording "
                          "as --aux (or the reference, where no auxiliary video was recorded)")
@@ -135,11 +143,12 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
                                         matched.features, work / "objects", progress)
     tracks = source.tracks(frames)
     lap("tracks")
-    extra = {"query": str(inputs.query.resolve()), "query_fingerprint": fingerprint(inputs.query),
+    prints = inputs.fingerprints
+    extra = {"query": str(inputs.query.resolve()), "query_fingerprint": prints["query"],
              "query_frames": given["query"][0],
              "reference": str(inputs.reference.resolve()) if inputs.reference else None,
-             "reference_fingerprint": fingerprint(inputs.reference) if inputs.reference else None,
-             "auxiliary": str(inputs.auxiliary.resolve()), "auxiliary_fingerprint": fingerprint(inputs.auxiliary),
+             "reference_fingerprint": prints["reference"],
+             "auxiliary": str(inputs.auxiliary.resolve()), "auxiliary_fingerprint": prints["auxiliary"],
              "prompts": str(inputs.prompts) if inputs.prompts else None, "mask_source": source.name,
              "warp": inputs.warp, "no_change_frames": sorted(prompts.no_change_frames),
              "proposals": source.record() if isinstance(source, proposals.ProposalSource) else None}
