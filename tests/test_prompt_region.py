@@ -180,6 +180,31 @@ def test_refinement_moves_the_boundary_to_the_edge_within_its_band():
     assert not refine.grabcut(image, np.zeros_like(truth)).any()
 
 
+def test_a_large_objects_boundary_is_refined_at_a_smaller_scale_within_its_band(monkeypatch):
+    """A window over ``MAX_WINDOW_PX`` is cut at a reduced scale (GrabCut's cost grows with it): the boundary still
+    goes to the edge, and nothing beyond the band's reach at full size changes."""
+    from annotator.metrics import iou
+    from annotator.segment import refine
+
+    rng = np.random.default_rng(2)
+    image = rng.integers(90, 130, (560, 800, 3)).astype(np.uint8)
+    truth = np.zeros((560, 800), bool)
+    truth[120:420, 200:600] = True
+    image[truth] = np.clip(rng.normal((190, 40, 40), 12, (truth.sum(), 3)), 0, 255).astype(np.uint8)
+    off = np.zeros_like(truth)
+    off[123:424, 204:596] = True  # 3-4 px short on three sides, 4 px over the bottom
+    assert (420 * 1.6) ** 2 > refine.MAX_WINDOW_PX and iou(off, truth) < 0.98
+    cut, sizes = cv2.grabCut, []
+    monkeypatch.setattr(cv2, "grabCut", lambda img, *a: (sizes.append(img.shape[0] * img.shape[1]), cut(img, *a))[1])
+    out = refine.grabcut(image, off)
+    assert sizes and max(sizes) <= 1.01 * refine.MAX_WINDOW_PX
+    assert iou(out, truth) > 0.99
+    scale = np.sqrt(refine.MAX_WINDOW_PX / ((424 - 123 + 2 * 128) * (596 - 204 + 2 * 128)))
+    reach = 2 * int(np.ceil(refine.BAND / scale)) + 3
+    band = cv2.dilate(off.astype(np.uint8), np.ones((reach, reach), np.uint8)).astype(bool)
+    assert not (out & ~band).any()
+
+
 class _Short(OnnxSegmenter):
     """A stand-in model whose mask stops 2-3 px short of the red block of ``_object_scene``."""
 
