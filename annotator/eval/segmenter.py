@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -27,7 +29,7 @@ from tqdm import tqdm
 from annotator.errors import InputError
 from annotator.io.atomic import write_image
 from annotator.metrics import iou
-from annotator.segment import data, prompt_region
+from annotator.segment import data, prompt_region, real_data
 from annotator.segment.onnx_models import BUNDLED_DIR
 from annotator.segment.predictor import Predictor
 from annotator.synth import splits
@@ -130,23 +132,26 @@ def evaluate_synthetic(model: str, seed: int, pairs: int, preset: str, per_recor
             "prompt_ms": round(1000 * float(np.mean(prompt_s)), 1)}
 
 
-def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: Path | None,
-                  distractors: bool = False, refine: bool = True) -> dict:
-    """Box prompts on real masks (e.g. ../shared/data/real/obchange_masks); overlays for a look."""
-    meta = json.loads(objects_json.read_text())
+@dataclass
+class BoxSample:
+    """One real object to prompt: its image, true mask and box (x0, y0, x1, y1, pixels)."""
+
+    name: str
+    rgb: np.ndarray
+    gt: np.ndarray
+    box: np.ndarray
+
+
+def _box_prompts(model: str, samples: Iterable[BoxSample], overlays: Path | None, distractors: bool = False,
+                 refine: bool = True) -> dict:
+    """Box prompts on real masks: IoU after the post-processing and raw, the raw mask's share outside the box,
+    latencies; overlays for a look (true outline green, mask red, cut by the post-processing magenta)."""
     predictor = Predictor(model, restrict=False)
-    rows, embed_s, prompt_s = [], [], []
-    for obj in meta["objects"]:
-        img_path = images_root / obj["room"] / obj["scene"] / obj["frame"]
-        bgr = cv2.imread(str(img_path))
-        gt = cv2.imread(str(objects_json.parent / obj["mask"]), cv2.IMREAD_GRAYSCALE)
-        if bgr is None or gt is None:
-            raise InputError(f"{img_path if bgr is None else obj['mask']}: missing or unreadable")
-        gt = gt > 127
-        rgb = bgr[..., ::-1].copy()
+    rows, embed_s, prompt_s, size = [], [], [], None
+    for sample in samples:
+        rgb, gt, box = sample.rgb, sample.gt, sample.box
         if distractors:
             rgb = with_distractor(rgb, gt)
-        box = np.array(obj["box_xyxy"], np.float32)
         t = time.perf_counter()
         predictor.set_image(rgb)
         embed_s.append(time.perf_counter() - t)
@@ -154,9 +159,9 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
         raw = predictor.predict(box=box, multimask_output=False).masks[0]
         pred = prompt_region.postprocess(raw, box, image=rgb if refine else None)
         prompt_s.append(time.perf_counter() - t)
-        rows.append({"object": f"{obj['room']}/{obj['scene']}/{obj['frame']}/{obj['object']}",
-                     "box_iou": round(iou(pred, gt), 4), "box_raw_iou": round(iou(raw, gt), 4),
+        rows.append({"object": sample.name, "box_iou": round(iou(pred, gt), 4), "box_raw_iou": round(iou(raw, gt), 4),
                      "outside_box": round(prompt_region.outside_box_share(raw, box), 4)})
+        size = list(rgb.shape[1::-1])
         if overlays is not None:
             overlays.mkdir(parents=True, exist_ok=True)
             vis = rgb.astype(np.float32)
@@ -165,17 +170,68 @@ def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: P
             cnt, _ = cv2.findContours(gt.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             vis = np.ascontiguousarray(vis.astype(np.uint8))
             cv2.drawContours(vis, cnt, -1, (0, 255, 0), 1)
-            x0, y0, x1, y1 = obj["box_xyxy"]
+            x0, y0, x1, y1 = (int(round(v)) for v in box)
             cv2.rectangle(vis, (x0, y0), (x1, y1), (255, 255, 0), 1)
             suffix = "_distractor" if distractors else ""
-            write_image(overlays / f"{obj['room']}_{obj['frame'][:-4]}_{obj['object']}{suffix}.png", vis)
+            write_image(overlays / f"{sample.name.replace('/', '_')}{suffix}.png", vis)
+    if not rows:
+        raise InputError("no objects to evaluate in the real images")
     leak = [r["outside_box"] for r in rows]
     return {"objects": rows, "box_iou_mean": round(float(np.mean([r["box_iou"] for r in rows])), 4),
             "box_raw_iou_mean": round(float(np.mean([r["box_raw_iou"] for r in rows])), 4),
             "box_iou_min": round(float(min(r["box_iou"] for r in rows)), 4),
             "outside_box_mean": round(float(np.mean(leak)), 4), "outside_box_worst": round(float(max(leak)), 4),
-            "size": list(rgb.shape[1::-1]), "embed_ms": round(1000 * float(np.mean(embed_s)), 1),
+            "size": size, "embed_ms": round(1000 * float(np.mean(embed_s)), 1),
             "prompt_ms": round(1000 * float(np.mean(prompt_s)), 1)}
+
+
+def evaluate_real(model: str, objects_json: Path, images_root: Path, overlays: Path | None,
+                  distractors: bool = False, refine: bool = True) -> dict:
+    """Box prompts on real masks (e.g. ../shared/data/real/obchange_masks); overlays for a look."""
+    meta = json.loads(objects_json.read_text())
+
+    def samples():
+        for obj in meta["objects"]:
+            img_path = images_root / obj["room"] / obj["scene"] / obj["frame"]
+            bgr = cv2.imread(str(img_path))
+            gt = cv2.imread(str(objects_json.parent / obj["mask"]), cv2.IMREAD_GRAYSCALE)
+            if bgr is None or gt is None:
+                raise InputError(f"{img_path if bgr is None else obj['mask']}: missing or unreadable")
+            name = f"{obj['room']}/{obj['scene']}/{obj['frame']}/{obj['object']}"
+            yield BoxSample(name, bgr[..., ::-1].copy(), gt > 127, np.array(obj["box_xyxy"], np.float32))
+
+    return _box_prompts(model, samples(), overlays, distractors, refine)
+
+
+MIN_PHOTO_OBJECT = 32 * 32  # COCO's "medium and large" objects: the smaller ones are not measured
+
+
+def evaluate_photos(model: str, root: Path, overlays: Path | None = None, refine: bool = True) -> dict:
+    """Box prompts on the real photos held out of the segmenter's training (``root``: a ``real_train`` folder):
+    the held-out COCO images' objects of at least 32² px, and the first frame of every DAVIS video (those held
+    out marked); the box is the true mask's."""
+    coco = root / "coco128_seg"
+
+    def photo_samples():
+        for path in real_data.coco_images(coco)[-real_data.COCO_HELD_OUT:]:
+            frame = real_data.coco_frame(coco, path)
+            for k in data.segmentable_ids(frame.instance, MIN_PHOTO_OBJECT):
+                gt = frame.instance == k
+                yield BoxSample(f"coco/{path.stem}/{k}", frame.rgb, gt, data.bbox(gt) + np.float32([0, 0, 1, 1]))
+
+    def first_frames():
+        davis = root / "davis2016"
+        for video in real_data.davis_videos(davis):
+            frames, masks = real_data.davis_video(davis, video)
+            gt = real_data.read_mask(masks[0])
+            held = "*" if video in real_data.DAVIS_HELD_OUT else ""
+            rgb = cv2.imread(str(frames[0]))[..., ::-1].copy()
+            yield BoxSample(f"davis/{video}{held}", rgb, gt, data.bbox(gt) + np.float32([0, 0, 1, 1]))
+
+    out = {}
+    for name, samples in (("coco_held_out", photo_samples()), ("davis_first_frames", first_frames())):
+        out[name] = _box_prompts(model, samples, overlays and overlays / name, refine=refine)
+    return out
 
 
 def table(result: dict, preset: str, seed: int, pairs: int) -> str:
@@ -188,6 +244,14 @@ def table(result: dict, preset: str, seed: int, pairs: int) -> str:
              f"  raw box masks outside the box (+5 %): mean {100 * result['outside_box_mean']:.2f} %, worst "
              f"{100 * result['outside_box_worst']:.1f} %",
              f"  latency: {result['embed_ms']:.1f} ms per embedding, {result['prompt_ms']:.1f} ms per prompt"]
+    for name, what in (("coco_held_out", "real photos held out (COCO, objects >= 32^2 px)"),
+                       ("davis_first_frames", "DAVIS first frames (* held out)")):
+        if name in result:
+            r = result[name]
+            lines.append(f"  {what}: {len(r['objects'])} objects, box IoU mean {r['box_iou_mean']:.3f} (raw "
+                         f"{r['box_raw_iou_mean']:.3f}), lowest {r['box_iou_min']:.3f}")
+            if name == "davis_first_frames":
+                lines += [f"    {row['object']}: {row['box_iou']:.3f}" for row in r["objects"]]
     real = result.get("real")
     if real:
         lines.append(f"  real: box IoU mean {real['box_iou_mean']:.3f} (raw {real['box_raw_iou_mean']:.3f}), lowest "

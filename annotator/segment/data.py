@@ -196,11 +196,14 @@ class CropSampler:
     """Random training crops (SAM-resized frame, one object, P prompts)."""
 
     def __init__(self, frames: list[Frame], crop: int = 512, prompts: int = 3, seed: int = 0,
-                 distractors: float = 0.0):
+                 distractors: float = 0.0, min_area: int = MIN_AREA, fit_large: float = 0.0):
+        """``fit_large``: the share of the objects larger than the crop that are shown scaled down to fit it (else
+        a crop of their middle); real photos' large objects must be seen whole to learn their extent."""
         self.frames, self.crop, self.prompts, self.distractors = frames, crop, prompts, distractors
+        self.fit_large = fit_large
         self.rng = np.random.default_rng(seed)
         self.transform = ResizeLongestSide(1024)
-        self.index = [(i, obj) for i, f in enumerate(frames) for obj in segmentable_ids(f.instance)]
+        self.index = [(i, obj) for i, f in enumerate(frames) for obj in segmentable_ids(f.instance, min_area)]
         self.photos = textures.photographs()
 
     def _paste_distractor(self, img: np.ndarray, obj_mask: np.ndarray) -> np.ndarray:
@@ -253,11 +256,18 @@ class CropSampler:
         rgb = self._augment(frame.rgb, obj_mask)
         h, w = rgb.shape[:2]
         nh, nw = self.transform.resized_size(h, w)
+        x0, y0, x1, y1 = bbox(obj_mask)
+        largest = max(x1 - x0 + 1, y1 - y0 + 1) * nw / w  # the object's size in the resized frame
+        if self.fit_large and largest > S - 32 and rng.random() < self.fit_large:
+            scale = (S - 32) / largest * rng.uniform(0.6, 1.0)
+            nh, nw = max(1, round(nh * scale)), max(1, round(nw * scale))
         big = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR).astype(np.float32)
         canvas = np.zeros((1024, 1024, 3), np.float32)
         canvas[:nh, :nw] = (big - SAM_MEAN) / SAM_STD
         gt_full = np.zeros((1024, 1024), bool)
         gt_full[:nh, :nw] = cv2.resize(obj_mask.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
+        if not gt_full.any():  # a thin object scaled away
+            return self.sample()
         x0, y0, x1, y1 = bbox(gt_full)
         cx = int(np.clip(rng.integers(int(x1) - S + 16, int(x0) - 15) if x1 - x0 < S - 32 else (x0 + x1) / 2 - S / 2,
                          0, 1024 - S))
@@ -278,3 +288,14 @@ class CropSampler:
             if mi is not None:
                 mask_input[k, 0], has_mask[k] = mi, 1.0
         return image, points, labels, mask_input, has_mask, np.repeat(gt[None], self.prompts, 0)
+
+
+class Mixture:
+    """Samples from several samplers, each drawn with its weight (generated and real frames in one batch)."""
+
+    def __init__(self, samplers: list[CropSampler], weights: list[float], seed: int = 0):
+        self.samplers, self.rng = samplers, np.random.default_rng(seed)
+        self.p = np.asarray(weights, np.float64) / np.sum(weights)
+
+    def sample(self):
+        return self.samplers[int(self.rng.choice(len(self.samplers), p=self.p))].sample()

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 
 from annotator.errors import CACHE_ERRORS, InputError, warn
 from annotator.io.atomic import atomic_file, write_json
-from annotator.segment import data
+from annotator.segment import data, real_data
 from annotator.segment.export import export, import_onnx
 from annotator.segment.prompt_region import BOX_MARGIN
 from annotator.segment.modeling.segmenter import Architecture, PromptableSegmenter
@@ -52,6 +52,11 @@ TIGHT = dict(BUNDLED, fine_tune="decoder", crop=WHOLE, batch=4, iters=600, lr=3e
 TIGHT_MIXED = dict(BUNDLED, fine_tune="decoder", iters=900, lr=3e-4, val_every=300, seed=7, outside_weight=3.0,
                    whole_every=2, whole_batch=4)
 
+# issue 31: the shipped weights fine-tuned whole (encoder and decoder) on a mix of generated frames and real photos
+# with masks (COCO polygons, DAVIS frames; ``real_data``), large real objects also shown scaled to fit the crop
+REAL = dict(BUNDLED, fine_tune="all", iters=1500, lr=6e-4, val_every=250, seed=11,
+            real={"share": 0.6, "davis_every": 4, "min_area": 400, "fit_large": 0.7})
+
 confs = {  # the trials' figures are in the model card
     "bundled": BUNDLED,
     "bundled-tight": TIGHT,
@@ -59,12 +64,16 @@ confs = {  # the trials' figures are in the model card
     "bundled-v2": dict(BUNDLED, distractors=0.35, interactive=True),
     "bundled-v3": dict(BUNDLED, distractors=0.35, interactive=True, arch=LARGE),
     "bundled-large": dict(BUNDLED, arch=LARGE),
+    "bundled-real": REAL,
     "smoke": {"train_pairs": 2, "hard_pairs": 0, "val_pairs": 1, "frames_per_recording": 3,
               "iters": 4, "batch": 2, "prompts": 2, "crop": 256, "lr": 1e-3, "weight_decay": 1e-4,
               "val_every": 2, "seed": 0, "threads": 2, "distractors": 0.5, "interactive": True,
               "arch": {"encoder_widths": [8, 16, 32], "encoder_blocks": 2, "decoder_width": 16, "decoder_fine": 8}},
 }
 confs["smoke-tight"] = dict(confs["smoke"], fine_tune="decoder", outside_weight=3.0, interactive=False)
+confs["smoke-real"] = dict(confs["smoke"], fine_tune="all", interactive=False,
+                           real={"share": 0.5, "davis_every": 20, "min_area": 400, "fit_large": 0.7})
+FINE_TUNES = (None, "decoder", "all")
 
 
 def _frames(cache: Path, name: str, seed: int, pairs: int, preset: str, per_rec: int, progress: bool):
@@ -189,8 +198,8 @@ def _losses(logits, iou_pred, gt):
 def check_init(conf: dict, init: Path | None) -> None:
     """Before any work: a conf that fine-tunes has the model it starts from (``init``), only such a conf takes one,
     and ``init`` holds a model made by this module with ``conf``'s architecture."""
-    if conf.get("fine_tune") not in (None, "decoder"):
-        raise ValueError(f"unknown fine_tune {conf['fine_tune']!r}: only 'decoder'")
+    if conf.get("fine_tune") not in FINE_TUNES:
+        raise ValueError(f"unknown fine_tune {conf['fine_tune']!r}: only 'decoder' or 'all'")
     if init is None:
         if conf.get("fine_tune"):
             raise InputError("this --conf fine-tunes a model: give it with --init DIR (a folder made by "
@@ -212,10 +221,27 @@ def check_init(conf: dict, init: Path | None) -> None:
                          f"{conf.get('arch') or 'default'}")
 
 
-def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
-    """Train with ``conf`` (a conf that fine-tunes starts from the model in ``init``) and write the model to
-    ``out_dir``; returns what model.json records."""
+def check_real(conf: dict, real: Path | None) -> None:
+    """Before any work: a conf that learns from real photos has them (``real``: a ``real_train`` folder)."""
+    if "real" not in conf:
+        if real is not None:
+            raise InputError(f"--real: this --conf trains on generated frames only; use one that reads real photos "
+                             f"({', '.join(sorted(k for k, c in confs.items() if 'real' in c))})")
+        return
+    if real is None:
+        raise InputError("this --conf learns from real photos: give their folder with --real DIR "
+                         "(e.g. ../shared/data/real_train, with coco128_seg/ and davis2016/)")
+    real_data.coco_images(real / "coco128_seg")
+    real_data.davis_videos(real / "davis2016")
+
+
+def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None,
+         real: Path | None = None) -> dict:
+    """Train with ``conf`` (a conf that fine-tunes starts from the model in ``init``; one with ``real`` settings
+    also learns from the real photos in ``real``) and write the model to ``out_dir``; returns what model.json
+    records."""
     check_init(conf, init)
+    check_real(conf, real)
     seed_everything(conf["seed"], conf["threads"])
     t0 = time.perf_counter()
     per = conf["frames_per_recording"]
@@ -231,9 +257,20 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     rng = np.random.default_rng(conf["seed"] + 1)
     val_batches = [_batch(data.CropSampler(val, conf["crop"], conf["prompts"], seed=123), conf["batch"])
                    for _ in range(6)]
+    real_conf, real_counts = conf.get("real"), {}
+    if real_conf:  # real photos mixed in; the checkpoint is chosen on generated and held-out real crops alike
+        real_train, real_val = (real_data.real_frames(real, split, real_conf["davis_every"])
+                                for split in real_data.SPLITS)
+        real_counts = {"real_train_frames": len(real_train), "real_held_out_frames": len(real_val)}
+        photos = data.CropSampler(real_train, conf["crop"], conf["prompts"], seed=conf["seed"] + 3,
+                                  min_area=real_conf["min_area"], fit_large=real_conf["fit_large"])
+        sampler = data.Mixture([sampler, photos], [1 - real_conf["share"], real_conf["share"]], seed=conf["seed"] + 4)
+        held_out = data.CropSampler(real_val, conf["crop"], conf["prompts"], seed=124, min_area=real_conf["min_area"],
+                                    fit_large=real_conf["fit_large"])
+        val_batches += [_batch(held_out, conf["batch"]) for _ in range(6)]
     arch = Architecture(**conf.get("arch", {}))
     model = PromptableSegmenter(arch) if init is None else import_onnx(init, arch)
-    trained = model if init is None else model.mask_decoder
+    trained = model.mask_decoder if conf.get("fine_tune") == "decoder" else model
     model.requires_grad_(False)
     trained.requires_grad_(True)
     last = {}
@@ -261,9 +298,14 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         model.eval()
         with torch.no_grad():
             figures = [losses(b) for b in val_batches]
-        val_iou = float(np.mean([actual[:, 0].mean().item() for _, actual, _ in figures]))
-        return val_iou, {"iter": it, "train_loss": round(last["loss"].item(), 4), "val_iou_mask0": round(val_iou, 4),
-                         "val_outside": round(float(np.mean([o.item() for _, _, o in figures])), 4)}
+        ious = [actual[:, 0].mean().item() for _, actual, _ in figures]
+        val_iou = float(np.mean(ious))
+        record = {"iter": it, "train_loss": round(last["loss"].item(), 4), "val_iou_mask0": round(val_iou, 4),
+                  "val_outside": round(float(np.mean([o.item() for _, _, o in figures])), 4)}
+        if real_conf:  # the generated crops first, then the held-out real ones
+            record.update(val_iou_generated=round(float(np.mean(ious[:6])), 4),
+                          val_iou_real=round(float(np.mean(ious[6:])), 4))
+        return val_iou, record
 
     result = fit(trained.parameters(), conf, step, validate,
                  lambda: {k: v.clone() for k, v in model.state_dict().items()}, "train segmenter", progress)
@@ -279,8 +321,10 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
             "train_seconds": round(time.perf_counter() - t0 - render_s, 1), "best_val_iou_mask0": round(best, 4),
             "history": history, "parameters": sum(p.numel() for p in model.parameters()),
             "torch": torch.__version__}
-    if init is not None:  # the encoder stays the one it started from, bit for bit (VSCDNet's backbone)
+    info.update(real_counts)
+    if conf.get("fine_tune") == "decoder":  # the encoder stays the one it started from, bit for bit
         shutil.copyfile(init / "encoder.onnx", out_dir / "encoder.onnx")
+    if init is not None:
         info["init"] = json.loads((init / "model.json").read_text())
     write_json(out_dir / "model.json", info)
     return info
