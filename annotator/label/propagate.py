@@ -5,13 +5,22 @@ local features inside its box (a RANSAC similarity between the two frames' match
 the whole frame's motion where the box holds too few), and the segmenter is prompted again there
 with the moved box. A prompt on a later frame replaces the propagated mask from that frame on.
 Propagation stops where the object leaves the view, the features lose it, the segmenter's
-predicted IoU collapses, or the mask jumps in size. Every recording is swept once forward and
-once backward, all its objects together, so each frame is embedded at most twice.
+predicted IoU collapses, or the mask jumps in size. A track must not grow into its surroundings a
+little on every frame (no single step large): each mask is also held against its anchor, the
+prompted frame's mask — its area times the features' scale change since then, and its appearance —
+and a mask that fills its box whole is suspect (a real object rarely does: the segmenter gave the
+box); such a runaway mask is replaced by the segmenter's answer to the anchor's box carried by the
+features, and where that one runs away too the track stops, saying so. An object that stopped (it
+left the view, was occluded, the features lost it) is looked for again for a while where the
+features carry the place it was lost, and taken up again where the mask there passes the checks.
+Every recording is swept once forward and once backward, all its objects together, so each frame is
+embedded at most twice.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -28,15 +37,45 @@ from annotator.segment.predictor import Predictor
 from annotator.segment.prompt_region import grow
 from annotator.threads import background
 
-confs = {"default": {"min_iou": 0.5, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
+confs = {"default": {"min_iou": 0.3, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
                      "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
                      "match": match.confs["mnn-ratio"], "kept_embeddings": 64, "restrict_masks": True,
-                     "refine_masks": True}}
+                     "refine_masks": True, "max_growth": 2.0, "max_box_fill": 0.97,
+                     "max_anchor_appearance_change": 0.8, "max_lost_frames": 30, "pick_up_every": 2,
+                     "mask_motion": True, "mask_margin": 3}}
 # kept_embeddings: frames the forward sweep embeds and the backward sweep will need again are kept (4 MB each)
 # max_appearance_change: Bhattacharyya distance of the hue-saturation histograms of the object's mask in two
 # neighbouring frames; above it the moved box holds something else (a wide pan, a lost track)
 # restrict_masks: cut each mask to what its prompt allows (annotator.segment.prompt_region); False keeps the raw masks
 # refine_masks: move each (restricted) mask's boundary to the image's edges (annotator.segment.refine)
+# max_growth: a mask's area over its anchor's (the prompted frame's mask) times the features' area change since
+# max_box_fill: a mask covering this share of its bounding box (more than its anchor did) is suspect: the box, not
+# the object
+# max_anchor_appearance_change: as max_appearance_change, against the anchor's mask (a slow drift onto another thing)
+# mask_motion: a track moves with the features on its own mask (grown by mask_margin px), not all inside its box
+# max_lost_frames, pick_up_every: a track that stopped is looked for again (every so many frames, so long) where
+# the features carry the place it was lost; taken up where a mask there passes the checks and looks like the anchor
+
+
+@dataclass
+class Anchor:
+    """What a track is held against between prompts: the prompted frame's mask area and appearance, the
+    prompted box carried by the features, and the features' scale change since (area ratio)."""
+
+    area: float
+    fill: float  # the share of its bounding box the mask covers
+    histogram: np.ndarray
+    box: tuple
+    area_scale: float = 1.0
+
+
+@dataclass
+class Lost:
+    """Where a track that stopped was lost: its box, carried by the features since, and its last masked frame."""
+
+    box: tuple
+    last: int
+    frames: int = 0  # frames looked through since
 
 
 def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
@@ -44,6 +83,12 @@ def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
     if len(xs) == 0:
         return None
     return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
+
+
+def box_fill(mask: np.ndarray) -> float:
+    """The share of its bounding box a (non-empty) mask covers."""
+    x0, y0, x1, y1 = box_of(mask)
+    return float(mask.sum()) / max((x1 - x0) * (y1 - y0), 1.0)
 
 
 class Motion:
@@ -58,20 +103,39 @@ class Motion:
             self.cache[(a, b)] = (self.features.keypoints(a)[m[:, 0]], self.features.keypoints(b)[m[:, 1]])
         return self.cache[(a, b)]
 
-    def move_box(self, box, a: int, b: int, size: tuple[int, int]) -> tuple[tuple | None, str]:
-        """``box`` of frame a carried into frame b, or None with the reason."""
+    def similarity(self, box, a: int, b: int, size: tuple[int, int], mask: np.ndarray | None = None
+                   ) -> np.ndarray | None:
+        """The 2×3 similarity carrying ``box`` of frame a into frame b, or None where too few matches agree: from
+        the features on the object's ``mask`` (where given, grown by ``mask_margin`` px), else those inside its box,
+        else the frame's."""
         src, dst = self(a, b)
         x0, y0, x1, y1 = grow(box, self.conf["box_margin"], size)
         inside = (src[:, 0] >= x0) & (src[:, 0] < x1) & (src[:, 1] >= y0) & (src[:, 1] < y1)
-        for sel in (inside, np.ones(len(src), bool)):  # the object's own features, else the frame's
+        choices = [inside, np.ones(len(src), bool)]
+        if mask is not None:
+            k = 2 * self.conf["mask_margin"] + 1
+            grown = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+            px = np.clip(np.round(src).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
+            choices.insert(0, grown[px[:, 1], px[:, 0]])
+        for sel in choices:  # the object's own features, else the frame's
             if sel.sum() >= self.conf["min_matches"]:
                 M, inl = cv2.estimateAffinePartial2D(src[sel], dst[sel], method=cv2.RANSAC,
                                                      ransacReprojThreshold=self.conf["ransac_px"])
                 if M is not None and inl.sum() >= self.conf["min_matches"]:
-                    corners = np.array([[box[0], box[1]], [box[2], box[1]], [box[0], box[3]], [box[2], box[3]]])
-                    moved = corners @ M[:, :2].T + M[:, 2]
-                    return (*moved.min(0), *moved.max(0)), ""
-        return None, "the features lost it"
+                    return M
+        return None
+
+    def move_box(self, box, a: int, b: int, size: tuple[int, int]) -> tuple[tuple | None, str]:
+        """``box`` of frame a carried into frame b, or None with the reason."""
+        M = self.similarity(box, a, b, size)
+        return (None, "the features lost it") if M is None else (moved_box(box, M), "")
+
+
+def moved_box(box, M: np.ndarray) -> tuple:
+    """The bounding box of ``box``'s corners moved by the 2×3 transform ``M``."""
+    corners = np.array([[box[0], box[1]], [box[2], box[1]], [box[0], box[3]], [box[2], box[3]]])
+    moved = corners @ M[:, :2].T + M[:, 2]
+    return (*moved.min(0), *moved.max(0))
 
 
 def _visible(box, size, conf) -> tuple[tuple | None, str]:
@@ -159,11 +223,13 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         embedded["frame"] = f
 
     worker, refining = background(), {}  # (object, frame) -> the future of its refined mask
+    raw: dict[tuple[int, int], np.ndarray] = {}  # (object, frame) -> the segmenter's mask, until the next step
 
     def finish(track: ObjectTrack, f: int, mask: np.ndarray, prompt: FramePrompt) -> None:
         """Keeps ``mask`` as the track's on ``f``: refined on the worker thread (OpenCV's GrabCut releases the
         GIL) while the sweep goes on to the next frame's embedding; ``refined_mask`` waits for it."""
         track.masks[f] = mask  # (its place in the track's order; replaced by the refined mask)
+        raw[(track.id, f)] = mask  # the segmenter's own mask: the next step's features are those on it
         if conf["refine_masks"] and conf["restrict_masks"]:  # raw masks are raw, as in the predictor
             refining[(track.id, f)] = worker.submit(_refined, image(f), mask, prompt)
 
@@ -173,61 +239,138 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             track.masks[f] = refining.pop((track.id, f)).result()
         return track.masks[f]
 
-    def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
-        """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded)."""
-        moved, why = motion.move_box(box, prev, f, frames.size)
-        if moved is not None:
-            moved, why = _visible(moved, frames.size, conf)
-        if moved is None:
-            track.stops.append(f"frame {frames.source_indices[f]}: {why}")
-            return None
-        embed(f)
-        prompt = FramePrompt(f, moved)
-        mask, score = _predict(predictor, prompt)
+    held: dict[int, Anchor] = {}  # object -> its anchor in this sweep
+
+    def anchor_of(track: ObjectTrack, f: int, mask: np.ndarray, box) -> Anchor:
+        return Anchor(float(mask.sum()), box_fill(mask), appearance(image(f), mask), box)
+
+    def checked(track: ObjectTrack, f: int, prev: int, box, mask: np.ndarray, score: float) -> str:
+        """Why the mask ``box`` prompted on ``f`` cannot carry the track on ('' where it can)."""
         before = refined_mask(track, prev).sum()
-        why = ("the predicted IoU collapsed" if score < conf["min_iou"] else "the mask vanished" if not mask.any()
-               else "the mask jumped in size" if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1)
-               <= conf["max_area_change"] else "")
-        if not why:
-            change = cv2.compareHist(appearance(image(prev), refined_mask(track, prev)), appearance(image(f), mask),
-                                     cv2.HISTCMP_BHATTACHARYYA)
-            why = "its appearance changed (another object?)" if change > conf["max_appearance_change"] else ""
+        if score < conf["min_iou"]:
+            return "the predicted IoU collapsed"
+        if not mask.any():
+            return "the mask vanished"
+        if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1) <= conf["max_area_change"]:
+            return "the mask jumped in size"
+        here = appearance(image(f), mask)
+        if cv2.compareHist(appearance(image(prev), refined_mask(track, prev)), here, cv2.HISTCMP_BHATTACHARYYA) \
+                > conf["max_appearance_change"]:
+            return "its appearance changed (another object?)"
+        anchor = held[track.id]
+        if cv2.compareHist(anchor.histogram, here, cv2.HISTCMP_BHATTACHARYYA) > conf["max_anchor_appearance_change"]:
+            return "it no longer looks like the prompted object"
+        growth = mask.sum() / max(anchor.area * anchor.area_scale, 1.0)
+        fill = box_fill(mask)
+        if growth > conf["max_growth"]:
+            return f"it grew into its surroundings ({growth:.1f}x the prompted area)"
+        if fill > max(conf["max_box_fill"], anchor.fill + 0.02):
+            return f"the mask fills its box ({100 * fill:.0f} %: the box, not the object)"
+        return ""
+
+    lost: dict[int, Lost] = {}  # object -> where it was lost (a track that stopped, carried by the features)
+
+    def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
+        """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded, the object
+        marked lost)."""
+        own = raw.get((track.id, prev)) if prev in prompts[track.id] else raw.pop((track.id, prev), None)
+        M = motion.similarity(box, prev, f, frames.size, own if conf["mask_motion"] else None)
+        moved = box if M is None else moved_box(box, M)
+        visible, why = (None, "the features lost it") if M is None else _visible(moved, frames.size, conf)
+        if visible is None:
+            track.stops.append(f"frame {frames.source_indices[f]}: {why}")
+            lost[track.id] = Lost(moved, prev)
+            return None
+        anchor = held[track.id]
+        anchor.box, anchor.area_scale = moved_box(anchor.box, M), anchor.area_scale * abs(np.linalg.det(M[:, :2]))
+        embed(f)
+        prompt = FramePrompt(f, visible)
+        mask, score = _predict(predictor, prompt)
+        why = checked(track, f, prev, visible, mask, score)
+        if why.startswith(("it grew", "the mask fills")):  # a runaway: the anchor's box, carried, instead
+            carried, _ = _visible(anchor.box, frames.size, conf)
+            if carried is not None:
+                retry = FramePrompt(f, carried)
+                retry_mask, retry_score = _predict(predictor, retry)
+                if not checked(track, f, prev, carried, retry_mask, retry_score):
+                    prompt, mask, score, why = retry, retry_mask, retry_score, ""
         if why:
             track.stops.append(f"frame {frames.source_indices[f]}: {why} (predicted IoU {score:.2f})")
+            lost[track.id] = Lost(moved, prev)
             return None
         finish(track, f, mask, prompt)
         track.scores[f] = score
         return box_of(mask)
 
+    def pick_up(track: ObjectTrack, prev: int, f: int) -> tuple | None:
+        """A lost object looked for again on ``f`` where the features carry the place it was lost: taken up
+        where the segmenter's mask there passes every check and looks like the prompted object; None while not."""
+        where, anchor = lost[track.id], held[track.id]
+        M = motion.similarity(where.box, prev, f, frames.size)
+        if M is not None:
+            where.box, anchor.box = moved_box(where.box, M), moved_box(anchor.box, M)
+            anchor.area_scale *= abs(np.linalg.det(M[:, :2]))
+        where.frames += 1
+        if where.frames > conf["max_lost_frames"]:
+            del lost[track.id]
+            return None
+        box, _ = _visible(where.box, frames.size, conf)
+        if box is None or where.frames % conf["pick_up_every"]:
+            return None
+        embed(f)
+        prompt = FramePrompt(f, box)
+        mask, score = _predict(predictor, prompt)
+        if checked(track, f, where.last, box, mask, score):
+            return None
+        if cv2.compareHist(anchor.histogram, appearance(image(f), mask), cv2.HISTCMP_BHATTACHARYYA) \
+                > conf["max_appearance_change"]:
+            return None
+        del lost[track.id]
+        finish(track, f, mask, prompt)
+        track.scores[f] = score
+        track.stops.append(f"frame {frames.source_indices[f]}: picked up again")
+        return box_of(mask)
+
+    def carry(track: ObjectTrack, state: dict, prev: int, f: int) -> None:
+        """One object from ``prev`` into ``f`` in a sweep: a live track stepped on, a lost one looked for."""
+        if track.id in state:
+            state[track.id] = step(track, state[track.id], prev, f)
+        elif track.id in lost:
+            state[track.id] = pick_up(track, prev, f)
+        if state.get(track.id, 0) is None:
+            del state[track.id]
+
     n = len(frames)
     bar = tqdm(total=2 * n, desc=f"propagate {frames.name}", unit="frame", disable=not progress, leave=False)
     state: dict[int, tuple] = {}  # object -> its box in the previous frame of the sweep
-    anchors: dict[tuple[int, int], tuple | None] = {}  # (object, prompt frame) -> the box its prompt gave
+    anchors: dict[tuple[int, int], Anchor] = {}  # (object, prompt frame) -> what its prompt gave
     for f in range(n):  # forward from each object's first prompt, re-anchored at every prompt
         for oid, track in tracks.items():
             if f in prompts[oid]:
                 embed(f)
                 mask, track.scores[f] = _predict(predictor, prompts[oid][f])
                 finish(track, f, mask, prompts[oid][f])
-                state[oid] = anchors[(oid, f)] = box_of(mask)
+                state[oid] = box_of(mask)
+                lost.pop(oid, None)
                 if state[oid] is None:
                     track.stops.append(f"frame {frames.source_indices[f]}: the prompt gave an empty mask")
                     del state[oid]
-            elif oid in state:
-                state[oid] = step(track, state[oid], f - 1, f)
-                if state[oid] is None:
-                    del state[oid]
+                else:
+                    anchors[(oid, f)] = anchor_of(track, f, mask, state[oid])
+                    held[oid] = replace(anchors[(oid, f)])
+            elif f > 0:
+                carry(track, state, f - 1, f)
         bar.update()
     state, embedded["forward"] = {}, False
+    lost.clear()
     for f in range(n - 1, -1, -1):  # backward from each object's first prompt
         for oid, track in tracks.items():
             first = min(prompts[oid])
-            if f == first and anchors.get((oid, f)) is not None:
-                state[oid] = anchors[(oid, f)]
-            elif f < first and oid in state:
-                state[oid] = step(track, state[oid], f + 1, f)
-                if state[oid] is None:
-                    del state[oid]
+            if f == first and (oid, f) in anchors:
+                held[oid] = replace(anchors[(oid, f)])
+                state[oid] = held[oid].box
+            elif f < first:
+                carry(track, state, f + 1, f)
         bar.update()
     bar.close()
     for oid, f in list(refining):

@@ -191,7 +191,7 @@ def table(result: dict) -> str:
     for oid, o in result["per_object"].items():
         stops = "; ".join(o["stops"]) or "visible to the end"
         lines.append(f"  object {oid} ({o['kind']}, {o['source']}): segmented in {o['frames']} frames; "
-                     f"stopped: {stops}")
+                     f"propagation: {stops}")
     if result["reconstruction"] is not None:
         lines.append("  " + colmap.summary_line(result["reconstruction"]))
     if result.get("reference_views") is not None:
