@@ -23,6 +23,7 @@ from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, Proposal
                                         change_maps, click_parts, confs, deepest, evidence_bars, group,
                                         keyframe_evidence, needed, regions, separate, unmarked)
 from annotator.metrics import iou
+from annotator.segment.onnx_models import Embedding, OnnxSegmenter, Prediction
 from annotator.segment.predictor import Predictor
 from annotator.label.tracks import ObjectTrack
 from annotator.label.union import UNMARKED
@@ -278,6 +279,37 @@ def _two_objects_frame(tmp_path: Path, recording: str = "auxiliary") -> FrameSet
     return FrameSet(recording, root, f"{recording}.mp4", [0], (160, 120), (160, 120), 15.0, 1)
 
 
+class ColourRegions(OnnxSegmenter):
+    """A stand-in segmenter for the flat-coloured frames of these tests: a click (or a box's centre) gets the
+    connected region of its pixel's colour (a box's cut to the box). The split and the clicks are the proposals'
+    logic, tested here on exact masks; the bundled model, trained on real photos too, takes two flat blocks 10 px
+    apart for one thing on a click (its model card), which no real image is."""
+
+    name = "colour regions"
+    clicks_single_mask = True
+
+    def embed(self, image):
+        return Embedding({"image": image}, image.shape[:2])
+
+    def decode(self, embedding, prompts, multimask):
+        image = embedding.tensors["image"].astype(int)
+        out = []
+        for p in prompts:
+            x0, y0, x1, y1 = (None if p.box is None else [int(round(v)) for v in p.box]) or (0, 0, 0, 0)
+            x, y = (int(round(v)) for v in p.points[0]) if p.points is not None else ((x0 + x1) // 2, (y0 + y1) // 2)
+            same = (np.abs(image - image[y, x]).sum(2) < 40).astype(np.uint8)
+            _, regions = cv2.connectedComponents(same)
+            mask = regions == regions[y, x]
+            if p.box is not None:
+                inside = np.zeros_like(mask)
+                inside[y0:y1, x0:x1] = True
+                mask &= inside
+            k = 3 if multimask else 1
+            out.append(Prediction(np.repeat(mask[None], k, 0), np.full(k, 0.9, np.float32),
+                                  np.zeros((k, 256, 256), np.float32)))
+        return out
+
+
 def test_a_region_holding_two_objects_is_split_into_one_candidate_each(tmp_path):
     frames = {"auxiliary": _two_objects_frame(tmp_path)}
     both = np.zeros((120, 160), bool)
@@ -286,11 +318,11 @@ def test_a_region_holding_two_objects_is_split_into_one_candidate_each(tmp_path)
     one[40:80, 30:70] = True
     blob = Candidate("disappeared", "auxiliary", 0, (28.0, 38.0, 122.0, 82.0), float(both.mean()), 0.9, pixels=both)
     single = Candidate("disappeared", "auxiliary", 0, (30.0, 40.0, 70.0, 80.0), float(one.mean()), 0.9, pixels=one)
-    parts = separate(confs["vscdnet"], [blob], frames, "bundled")
+    parts = separate(confs["vscdnet"], [blob], frames, ColourRegions())
     assert len(parts) == 2 and all(p.kind == "disappeared" and p.frame == 0 and p.score == 0.9 for p in parts)
     boxes = sorted(p.box for p in parts)
     assert box_iou(boxes[0], (30, 40, 70, 80)) > 0.8 and box_iou(boxes[1], (80, 40, 120, 80)) > 0.8
-    assert separate(confs["vscdnet"], [single], frames, "bundled") == [single]  # one object: kept as it is
+    assert separate(confs["vscdnet"], [single], frames, ColourRegions()) == [single]  # one object: kept as it is
 
 
 def test_an_appeared_region_that_holds_part_of_an_object_is_prompted_by_a_click_that_finds_the_whole(tmp_path):
@@ -311,11 +343,11 @@ def test_an_appeared_region_that_holds_part_of_an_object_is_prompted_by_a_click_
     part, whole, gone, alarm, unconfirmed = (proposal("appeared", top), proposal("appeared", red),
                                              proposal("disappeared", top), proposal("appeared", wall),
                                              proposal("appeared", top, confirmed=False))
-    click_parts(confs["vscdnet"], [part, whole, gone, alarm, unconfirmed], frames, "bundled")
+    click_parts(confs["vscdnet"], [part, whole, gone, alarm, unconfirmed], frames, ColourRegions())
     assert part.best.box == (30.0, 40.0, 70.0, 54.0) and part.best.point == (49.0, 46.0)  # the ridge's centre
     assert part.prompt().prompts == (FramePrompt(0, points=((49.0, 46.0),), labels=(1,)),)
     assert part.record()["click"] == [49.0, 46.0]
-    predictor = Predictor("bundled", refine=False)
+    predictor = Predictor(ColourRegions(), refine=False)
     predictor.set_image(np.ascontiguousarray(frames["query"].image(0)))
     by_box, _ = _predict(predictor, FramePrompt(0, part.best.box))
     by_click, _ = _predict(predictor, part.prompt().prompts[0])
