@@ -242,5 +242,7 @@ def test_a_box_is_decoded_on_its_window_with_the_masks_of_the_whole_grid():
         outside = np.ones((256, 256), bool)
         outside[4 * r0:4 * r1, 4 * c0:4 * c1] = False
         assert (windowed.low_res[0][outside] < 0).all() and outside.any()
+        # fed back as a mask prompt, the windowed logits (background beyond the window) act as the whole grid's
         again = p.predict(box=box, mask_input=windowed.low_res[0], multimask_output=False)
-        assert iou(prompt_region.restrict(again.masks[0], box), prompt_region.restrict(windowed.masks[0], box)) > 0.9
+        like_whole = p.predict(box=box, mask_input=whole.low_res[0], multimask_output=False)
+        assert iou(prompt_region.restrict(again.masks[0], box), prompt_region.restrict(like_whole.masks[0], box)) > 0.9
