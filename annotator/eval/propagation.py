@@ -55,9 +55,8 @@ def evaluate_video(conf: dict, predictor: Predictor, root: Path, video: str, wor
     t = time.perf_counter()
     feats = features.main(chain.confs["default"]["features"], frames, work, progress=False)
     feature_seconds = time.perf_counter() - t  # shared with the matching in ``annotate pair`` (0 when cached)
-    ys, xs = np.nonzero(gts[0])
-    box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
-    obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(frames.source_indices[0], box),), label=video)
+    obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(frames.source_indices[0], propagate.box_of(gts[0])),),
+                       label=video)
     t = time.perf_counter()
     (track,) = propagate.propagate(conf, predictor, frames, feats, [obj], progress)
     seconds = time.perf_counter() - t

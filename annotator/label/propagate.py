@@ -68,6 +68,10 @@ class Anchor:
     box: tuple
     area_scale: float = 1.0
 
+    def carry(self, M: np.ndarray) -> None:
+        """Moves the prompted box on by the features' 2×3 similarity ``M`` and adds its area change."""
+        self.box, self.area_scale = moved_box(self.box, M), self.area_scale * abs(np.linalg.det(M[:, :2]))
+
 
 @dataclass
 class Lost:
@@ -244,29 +248,30 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
     def anchor_of(track: ObjectTrack, f: int, mask: np.ndarray, box) -> Anchor:
         return Anchor(float(mask.sum()), box_fill(mask), appearance(image(f), mask), box)
 
-    def checked(track: ObjectTrack, f: int, prev: int, box, mask: np.ndarray, score: float) -> str:
-        """Why the mask ``box`` prompted on ``f`` cannot carry the track on ('' where it can)."""
+    def checked(track: ObjectTrack, f: int, prev: int, box, mask: np.ndarray, score: float) -> tuple[str, bool]:
+        """Why the mask ``box`` prompted on ``f`` cannot carry the track on ('' where it can), and whether it is a
+        runaway (grown into its surroundings, or the box)."""
         before = refined_mask(track, prev).sum()
         if score < conf["min_iou"]:
-            return "the predicted IoU collapsed"
+            return "the predicted IoU collapsed", False
         if not mask.any():
-            return "the mask vanished"
+            return "the mask vanished", False
         if not 1 / conf["max_area_change"] <= mask.sum() / max(before, 1) <= conf["max_area_change"]:
-            return "the mask jumped in size"
+            return "the mask jumped in size", False
         here = appearance(image(f), mask)
         if cv2.compareHist(appearance(image(prev), refined_mask(track, prev)), here, cv2.HISTCMP_BHATTACHARYYA) \
                 > conf["max_appearance_change"]:
-            return "its appearance changed (another object?)"
+            return "its appearance changed (another object?)", False
         anchor = held[track.id]
         if cv2.compareHist(anchor.histogram, here, cv2.HISTCMP_BHATTACHARYYA) > conf["max_anchor_appearance_change"]:
-            return "it no longer looks like the prompted object"
+            return "it no longer looks like the prompted object", False
         growth = mask.sum() / max(anchor.area * anchor.area_scale, 1.0)
         fill = box_fill(mask)
         if growth > conf["max_growth"]:
-            return f"it grew into its surroundings ({growth:.1f}x the prompted area)"
+            return f"it grew into its surroundings ({growth:.1f}x the prompted area)", True
         if fill > max(conf["max_box_fill"], anchor.fill + 0.02):
-            return f"the mask fills its box ({100 * fill:.0f} %: the box, not the object)"
-        return ""
+            return f"the mask fills its box ({100 * fill:.0f} %: the box, not the object)", True
+        return "", False
 
     lost: dict[int, Lost] = {}  # object -> where it was lost (a track that stopped, carried by the features)
 
@@ -282,17 +287,17 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             lost[track.id] = Lost(moved, prev)
             return None
         anchor = held[track.id]
-        anchor.box, anchor.area_scale = moved_box(anchor.box, M), anchor.area_scale * abs(np.linalg.det(M[:, :2]))
+        anchor.carry(M)
         embed(f)
         prompt = FramePrompt(f, visible)
         mask, score = _predict(predictor, prompt)
-        why = checked(track, f, prev, visible, mask, score)
-        if why.startswith(("it grew", "the mask fills")):  # a runaway: the anchor's box, carried, instead
+        why, runaway = checked(track, f, prev, visible, mask, score)
+        if runaway:  # the anchor's box, carried, instead
             carried, _ = _visible(anchor.box, frames.size, conf)
             if carried is not None:
                 retry = FramePrompt(f, carried)
                 retry_mask, retry_score = _predict(predictor, retry)
-                if not checked(track, f, prev, carried, retry_mask, retry_score):
+                if not checked(track, f, prev, carried, retry_mask, retry_score)[0]:
                     prompt, mask, score, why = retry, retry_mask, retry_score, ""
         if why:
             track.stops.append(f"frame {frames.source_indices[f]}: {why} (predicted IoU {score:.2f})")
@@ -308,8 +313,8 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         where, anchor = lost[track.id], held[track.id]
         M = motion.similarity(where.box, prev, f, frames.size)
         if M is not None:
-            where.box, anchor.box = moved_box(where.box, M), moved_box(anchor.box, M)
-            anchor.area_scale *= abs(np.linalg.det(M[:, :2]))
+            where.box = moved_box(where.box, M)
+            anchor.carry(M)
         where.frames += 1
         if where.frames > conf["max_lost_frames"]:
             del lost[track.id]
@@ -320,7 +325,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         embed(f)
         prompt = FramePrompt(f, box)
         mask, score = _predict(predictor, prompt)
-        if checked(track, f, where.last, box, mask, score):
+        if checked(track, f, where.last, box, mask, score)[0]:
             return None
         if cv2.compareHist(anchor.histogram, appearance(image(f), mask), cv2.HISTCMP_BHATTACHARYYA) \
                 > conf["max_appearance_change"]:
