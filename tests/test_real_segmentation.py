@@ -2,51 +2,21 @@
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
 from annotator.cli import main as cli
+from annotator.errors import InputError
+from annotator.io import real_photos
 from annotator.segment import real_data, train
-
-
-def _texture(rng: np.random.Generator, h: int, w: int, scale: int = 4) -> np.ndarray:
-    small = rng.integers(0, 256, (h // scale + 1, w // scale + 1, 3)).astype(np.uint8)
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)[:h, :w]
-
-
-def make_real_train(root: Path, images: int = 30, frames: int = 6, size: tuple[int, int] = (96, 72)) -> Path:
-    """A tiny ``real_train`` folder in the real layouts: COCO YOLO-seg photos with one square polygon and one
-    smaller one inside it, DAVIS videos of a square moving over texture (two of them the held-out names)."""
-    rng = np.random.default_rng(0)
-    w, h = size
-    (root / "coco128_seg" / "images" / "train2017").mkdir(parents=True)
-    (root / "coco128_seg" / "labels" / "train2017").mkdir(parents=True)
-    for i in range(images):
-        img = _texture(rng, h, w)
-        cv2.rectangle(img, (20, 10), (60, 50), (200, 40, 40), -1)
-        cv2.imwrite(str(root / "coco128_seg" / "images" / "train2017" / f"{i:012d}.jpg"), img)
-        big = [20 / w, 10 / h, 61 / w, 10 / h, 61 / w, 51 / h, 20 / w, 51 / h]
-        small = [30 / w, 20 / h, 40 / w, 20 / h, 40 / w, 30 / h, 30 / w, 30 / h]
-        (root / "coco128_seg" / "labels" / "train2017" / f"{i:012d}.txt").write_text(
-            "\n".join(" ".join(map(str, [c, *p])) for c, p in ((41, small), (56, big))))
-    for video in ("alpha", *real_data.DAVIS_HELD_OUT):
-        for f in range(frames):
-            img, mask = _texture(rng, h, w), np.zeros((h, w), np.uint8)
-            x = 10 + 5 * f
-            cv2.rectangle(img, (x, 20), (x + 30, 50), (40, 200, 40), -1)
-            cv2.rectangle(mask, (x, 20), (x + 30, 50), 255, -1)
-            for sub, im in (("JPEGImages", img), ("Annotations", mask)):
-                (root / "davis2016" / sub / video).mkdir(parents=True, exist_ok=True)
-                cv2.imwrite(str(root / "davis2016" / sub / video / f"{f:05d}.{'jpg' if sub[0] == 'J' else 'png'}"), im)
-    return root
+from real_layouts import make_real_train, texture
 
 
 def test_coco_polygons_become_instances_the_smaller_in_front(tmp_path):
     root = make_real_train(tmp_path / "real", images=29)
-    frame = real_data.coco_frame(root / "coco128_seg", real_data.coco_images(root / "coco128_seg")[0])
+    frame = real_data.coco_frame(root / "coco128_seg", real_photos.coco_images(root / "coco128_seg")[0])
     small, big = frame.instance == 1, frame.instance == 2
     assert small[20:30, 30:40].all() and small.sum() <= 11 * 11  # drawn last: in front of the big one
     assert big[10:51, 20:61].sum() == 41 * 41 - small.sum() and not big[:10].any()
@@ -56,9 +26,9 @@ def test_a_fixed_part_of_each_source_is_held_out(tmp_path):
     root = make_real_train(tmp_path / "real", images=30, frames=6)
     train_frames = real_data.real_frames(root, "train", davis_every=2)
     held = real_data.real_frames(root, "held-out", davis_every=2)
-    assert len(held) == real_data.COCO_HELD_OUT + 2 * 3  # the last 28 photos, the two named videos
-    assert len(train_frames) == 30 - real_data.COCO_HELD_OUT + 3
-    with pytest.raises(real_data.InputError, match="coco128_seg"):
+    assert len(held) == real_photos.COCO_HELD_OUT + 2 * 3  # the last 28 photos, the two named videos
+    assert len(train_frames) == 30 - real_photos.COCO_HELD_OUT + 3
+    with pytest.raises(InputError, match="coco128_seg"):
         real_data.real_frames(tmp_path / "nothing", "train")
 
 
@@ -130,7 +100,7 @@ def test_a_track_cannot_grow_into_its_surroundings(tmp_path):
     from annotator.matching import features
 
     rng = np.random.default_rng(3)
-    still = _texture(rng, 240, 320)
+    still = texture(rng, 240, 320)
     (tmp_path / "video").mkdir()
     for f in range(16):
         cv2.imwrite(str(tmp_path / "video" / f"{f:03d}.png"), still)
@@ -151,8 +121,8 @@ def test_eval_propagation_measures_j_on_a_davis_layout_video(tmp_path, capsys):
     left out), overlays."""
     rng = np.random.default_rng(5)
     root = tmp_path / "davis"
-    background = (0.4 * _texture(rng, 240, 320, 6) + 70).astype(np.uint8)  # muted: a thing of its own colour on it
-    thing = (0.3 * _texture(rng, 60, 70, 3) + np.array([170, 90, 20])).astype(np.uint8)
+    background = (0.4 * texture(rng, 240, 320, 6) + 70).astype(np.uint8)  # muted: a thing of its own colour on it
+    thing = (0.3 * texture(rng, 60, 70, 3) + np.array([170, 90, 20])).astype(np.uint8)
     for f in range(10):
         img, mask = background.copy(), np.zeros((240, 320), np.uint8)
         x, y = 60 + 12 * f, 80 + 3 * f
@@ -206,7 +176,7 @@ def test_an_object_hidden_for_a_while_is_picked_up_again_and_another_one_is_not(
     from annotator.matching import features
 
     rng = np.random.default_rng(4)
-    background = _texture(rng, 240, 320)
+    background = texture(rng, 240, 320)
     background[..., 0] = 0  # no red: the red thing stands out
     (tmp_path / "video").mkdir()
     for f in range(16):

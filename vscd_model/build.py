@@ -19,6 +19,8 @@ from vscd_model.modeling.small_encoder import SmallConvEncoder
 from vscd_model.modeling.vscdnet import HeadConf, Switches, VSCDNet
 
 BUNDLED_DIR = Path(__file__).parent / "bundled"
+SHIPPED = {"bundled": BUNDLED_DIR,  # the default: trained on generated pairs only
+           "bundled-real": Path(__file__).parent / "bundled_real"}  # continued on real images (non-commercial)
 WEIGHTS, CARD = "weights.pt", "model.json"
 
 
@@ -60,15 +62,16 @@ def mask_settings(info: dict) -> tuple[float, float]:
 
 
 def model_dir(spec: str | Path) -> Path:
-    return BUNDLED_DIR if str(spec) == "bundled" else Path(spec)
+    """The folder of a shipped model's name (``SHIPPED``) or of a path."""
+    return SHIPPED.get(str(spec), Path(spec))
 
 
 def require_model_folder(spec: str | Path) -> Path:
     """The model folder ``spec`` names, refused at once when it lacks model.json or weights.pt."""
     root = model_dir(spec)
     if not (root / CARD).is_file() or not (root / WEIGHTS).is_file():
-        raise InputError(f"{root}: not a VSCDNet model folder (needs {CARD} and {WEIGHTS}); pass 'bundled' or "
-                         "a folder written by 'annotate train model'")
+        raise InputError(f"{root}: not a VSCDNet model folder (needs {CARD} and {WEIGHTS}); pass 'bundled', "
+                         "'bundled-real' or a folder written by 'annotate train model'")
     return root
 
 

@@ -16,11 +16,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from annotator.errors import CACHE_ERRORS, warn
+from annotator.errors import CACHE_ERRORS, InputError, warn
 from annotator.ingest import keyframe_indices
 from annotator.geometry import PinholeCamera, backproject_depth, project
 from annotator.io.atomic import atomic_dir, atomic_file
 from annotator.io.labels import LabelSet
+from annotator.io.pairs import read_meta
 from annotator.io.recording import open_recording
 from annotator.synth.groundtruth import depth_map, overlap_matrix
 from annotator.synth import generate
@@ -31,16 +32,51 @@ SPLITS = {  # name: (generator seed, preset)
     "train-hard": (3_100_000, "hard"),
     "val-default": (4_000_000, "default"),
     "val-hard": (4_100_000, "hard"),
+    # on the real sweep REAL/redkitchen (its training part; objects cut from REAL's training photos)
+    "train-backdrop": (5_000_000, "backdrop"),
+    "train-backdrop-nochange": (5_100_000, "backdrop"),  # stretches of the sweep far apart in time, nothing moved
+    "val-backdrop": (5_200_000, "backdrop"),
 }
+SPLIT_SYNTH = {"train-backdrop-nochange": {"changes": [0, 0], "objects": [0, 2]}}
+BACKDROP_SWEEP = "redkitchen"  # under the real_train folder
+NOCHANGE_PHOTOS = "hope_nochange"  # REAL/hope_nochange/scene_NNNN/*.jpg: photos of one scene, nothing moved
+NOCHANGE_TRAIN_SCENES = 3  # the first three scenes train; the rest are held out (``evaluate.evaluate_no_change``)
 PACK_VERSION = 1
 DEPTH_GRID = 64  # depth is packed at 64×64, resized to the token grid when flow targets are made
 
 
-def generate_split(split: str, pairs: int, cache: Path, synth: dict | None = None, progress: bool = True) -> list[Path]:
-    """The split's pairs under ``cache/pairs/<split>`` (generated once; ``synth`` overrides the preset)."""
+def generate_split(split: str, pairs: int, cache: Path, synth: dict | None = None, progress: bool = True,
+                   real: Path | None = None) -> list[Path]:
+    """The split's pairs under ``cache/pairs/<split>`` (generated once; ``synth`` overrides the preset; the
+    backdrop splits draw on the real data folder ``real``)."""
     seed, preset = SPLITS[split]
-    return generate.main(generate.make_conf(preset, **(synth or {})), cache / "pairs" / split, pairs=pairs,
-                         seed=seed, progress=progress)
+    overrides = {**(synth or {}), **SPLIT_SYNTH.get(split, {})}
+    if preset == "backdrop":
+        if real is None:
+            raise InputError(f"the {split} pairs are drawn on real frames: give --real DIR "
+                             "(e.g. ../shared/data/real_train)")
+        overrides = {k: v for k, v in overrides.items() if k in generate.confs["backdrop"]}
+        conf = generate.make_conf(preset, backdrop=Path(real) / BACKDROP_SWEEP, cutouts=real, **overrides)
+    else:
+        conf = generate.make_conf(preset, **overrides)
+    return generate.main(conf, cache / "pairs" / split, pairs=pairs, seed=seed, progress=progress)
+
+
+def no_change_scenes(real: Path, split: str) -> list[Path]:
+    """The photo sets of ``REAL/hope_nochange`` of ``split`` ("train": the first NOCHANGE_TRAIN_SCENES, "test":
+    the rest)."""
+    scenes = sorted(p for p in (Path(real) / NOCHANGE_PHOTOS).glob("scene_*") if p.is_dir())
+    if len(scenes) <= NOCHANGE_TRAIN_SCENES:
+        raise InputError(f"{Path(real) / NOCHANGE_PHOTOS}: {len(scenes)} scene_NNNN folders; the no-change photo sets "
+                         f"need more than {NOCHANGE_TRAIN_SCENES} (the first train, the rest are held out)")
+    return scenes[:NOCHANGE_TRAIN_SCENES] if split == "train" else scenes[NOCHANGE_TRAIN_SCENES:]
+
+
+def scene_photos(scene: Path) -> list[np.ndarray]:
+    photos = sorted(p for p in Path(scene).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    if len(photos) < 2:
+        raise InputError(f"{scene}: {len(photos)} photo(s); a no-change set needs two or more of one scene")
+    return [f for _, f in open_recording(Path(scene)).frames()]
 
 
 @dataclass
@@ -131,14 +167,37 @@ def pack(pair: Path, size: int, cache: Path, encoder=None, encoder_key: str = ""
             corrupt = True
     if packed is None:
         labels = LabelSet.open(pair / "gt")
-        query = read_frames(pair / "query.mp4")
+        recordings = read_meta(pair)["recordings"]
+        query = read_frames(pair / recordings["query"]["path"])
         with atomic_dir(out, "pack", force=corrupt) as tmp:  # a corrupt one also holds the depth and tokens added
-            np.save(tmp / "ref.npy", transforms.resize_frames(read_frames(pair / "reference.mp4"), size))
+            np.save(tmp / "ref.npy", transforms.resize_frames(read_frames(pair / recordings["reference"]["path"]),
+                                                              size))
             np.save(tmp / "query.npy", transforms.resize_frames(query, size))
             np.save(tmp / "masks.npy", transforms.resize_masks([labels.mask(f) for f in range(len(query))], size)
                     .astype(np.float16))
             np.save(tmp / "overlap.npy", overlap_matrix(pair, "query", "reference", step=16).astype(np.float32))
         packed = _load_packed(pair, out)
+    return _with_tokens(packed, out, encoder, encoder_key)
+
+
+def pack_no_change(scene: Path, size: int, cache: Path, encoder=None, encoder_key: str = "") -> list[PackedPair]:
+    """A no-change photo set as packed pairs, one per ordered pair of photos (one the reference, another the
+    query: the lighting and the viewpoint differ, nothing moved); masks all zero, no view overlap known (the
+    alignment loss skips it) and no geometry (no flow loss). The photos are encoded once per scene."""
+    scene = Path(scene)
+    photos = transforms.resize_frames(scene_photos(scene), size)
+    folder = cache / "packed" / f"nochange_{scene.parent.name}_{scene.name}_{size}_v{PACK_VERSION}"
+    folder.mkdir(parents=True, exist_ok=True)
+    whole = _with_tokens(PackedPair(scene.name, photos, photos, np.zeros((len(photos), size, size), np.float32),
+                                    np.zeros((len(photos), len(photos)), np.float32)), folder, encoder, encoder_key)
+    pick = lambda tokens, k: None if tokens is None else tokens[k:k + 1]  # noqa: E731
+    return [PackedPair(f"{scene.name}#{i}-{j}", photos[i:i + 1], photos[j:j + 1], whole.masks[j:j + 1],
+                       np.zeros((1, 1), np.float32), pick(whole.ref_tokens, i), pick(whole.query_tokens, j))
+            for i in range(len(photos)) for j in range(len(photos)) if i != j]
+
+
+def _with_tokens(packed: PackedPair, out: Path, encoder, encoder_key: str) -> PackedPair:
+    """``packed`` with a frozen ``encoder``'s tokens of every frame (cached in ``out`` under ``encoder_key``)."""
     if encoder is not None:
         for rec in ("ref", "query"):
             path = out / f"{rec}_tokens_{encoder_key}.npy"
@@ -205,13 +264,15 @@ class KeyframeSampler:
     (not with a frozen encoder's cached tokens), an independent photometric change of each
     video's frames (for a frozen encoder: of the RGB the decoder sees)."""
 
-    def __init__(self, pairs: list[PackedPair], query_frames: int, ref_frames: int, seed: int):
+    def __init__(self, pairs: list[PackedPair], query_frames: int, ref_frames: int, seed: int,
+                 weights: np.ndarray | None = None):
         self.pairs, self.tq, self.tr = pairs, query_frames, ref_frames
         self.rng = np.random.default_rng(seed)
+        self.p = None if weights is None else np.asarray(weights, float) / np.sum(weights)
 
     def sample(self) -> Sample:
         rng = self.rng
-        p = self.pairs[rng.integers(len(self.pairs))]
+        p = self.pairs[rng.choice(len(self.pairs), p=self.p) if self.p is not None else rng.integers(len(self.pairs))]
         span = rng.uniform(0.33, 1.0)
         lo = rng.uniform(0, 1 - span)
         qi = span_indices(rng, len(p.query), self.tq, lo, lo + span)

@@ -9,6 +9,7 @@ model's own calibration used.
 
 from __future__ import annotations
 
+import itertools
 import json
 from functools import lru_cache
 from pathlib import Path
@@ -79,12 +80,21 @@ def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool 
 
 
 def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cache: Path, keyframes: int = 32,
-         progress: bool = True, precision: str = "auto") -> dict:
+         progress: bool = True, precision: str = "auto", real: Path | None = None) -> dict:
+    """``preset`` backdrop: the test pairs on the held-out part of the real sweep ``real/redkitchen`` with
+    held-out photos' objects (``annotator.synth.backdrop``), the baseline tuned on validation pairs of its
+    training part."""
     net, info = load_model(model)  # a wrong --model is reported before any generating
     check_held_out(model, seed, pairs)
-    test = generate.main(generate.make_conf(preset), work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed,
-                         progress=progress)
-    val = data.generate_split(f"val-{preset}", 2 if preset == "hard" else 4, cache, progress=progress)
+    if preset == "backdrop":
+        if real is None:
+            raise InputError("--preset backdrop draws on the real sweep: give --real-train DIR "
+                             "(e.g. ../shared/data/real_train)")
+        conf = generate.make_conf(preset, backdrop=Path(real) / data.BACKDROP_SWEEP, cutouts=real, split="test")
+    else:
+        conf = generate.make_conf(preset)
+    test = generate.main(conf, work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed, progress=progress)
+    val = data.generate_split(f"val-{preset}", 2 if preset == "hard" else 4, cache, progress=progress, real=real)
     tuned = tune_baseline(val, keyframes, work / f"val-{preset}", progress)
     pred_root = work / "pred" / f"{preset}-{seed}"
     threshold, min_area = mask_settings(info)
@@ -212,4 +222,36 @@ def real_table(result: dict) -> str:
         lines.append(f"{row['frame']:32s} {cell(row['same_view']):>24s} {cell(row['cross_view']):>24s}")
     lines.append(f"{'mean':32s} {cell(result['same_view']):>24s} {cell(result['cross_view']):>24s}")
     lines.append(f"cross-view / same-view F1: {result['cross_to_same_view']:.2f}")
+    return "\n".join(lines)
+
+
+def evaluate_no_change(model: str | Path, real: Path, split: str = "test", precision: str = "auto") -> dict:
+    """Real no-change photo sets (``real/hope_nochange``; ``split`` "test": the scenes held out of training,
+    "train": the ones trained on): every ordered pair of a scene's photos, one the reference and another the
+    query (other viewpoint, other lighting); nothing moved, so every marked pixel is a false alarm. The
+    share of query frames with any mark (the issue's figure) and of pixels marked."""
+    net, info = load_model(model)
+    threshold, min_area = mask_settings(info)
+    predictor = VSCDPredictor(net, precision=precision)
+    rows = []
+    for scene in data.no_change_scenes(real, split):
+        photos = data.scene_photos(scene)
+        for i, j in itertools.permutations(range(len(photos)), 2):
+            pred = binarize(predictor.predict([photos[i]], [photos[j]]).probs[0], threshold, min_area)
+            rows.append({"scene": scene.name, "reference": i, "query": j, "marked_share": round(float(pred.mean()), 5)})
+    marked = [r["marked_share"] > 0 for r in rows]
+    return {"model": str(model), "precision": predictor.precision, "split": split, "frames": rows,
+            "frames_marked": int(sum(marked)), "frames_total": len(rows),
+            "frames_marked_share": round(float(np.mean(marked)), 4),
+            "pixels_marked_share": round(float(np.mean([r["marked_share"] for r in rows])), 5)}
+
+
+def no_change_table(result: dict) -> str:
+    lines = [f"real no-change photo sets ({result['split']} scenes), model {result['model']}: "
+             "every ordered pair of a scene's photos, reference -> query"]
+    lines += [f"  {r['scene']} photo {r['reference']} -> {r['query']}: {100 * r['marked_share']:.2f} % of the "
+              "frame marked" for r in result["frames"] if r["marked_share"] > 0]
+    lines.append(f"frames with any mark: {result['frames_marked']} of {result['frames_total']} "
+                 f"({100 * result['frames_marked_share']:.0f} %); "
+                 f"pixels marked {100 * result['pixels_marked_share']:.2f} %")
     return "\n".join(lines)

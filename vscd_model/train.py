@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -27,7 +28,8 @@ from annotator.io.atomic import atomic_file, write_json
 from annotator.segment.onnx_models import BUNDLED_DIR as SEGMENTER_DIR
 from annotator.training import bce_dice, fit, seed_everything
 from vscd_model import data, transforms
-from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
+from annotator.synth import backdrop
+from vscd_model.build import CARD, WEIGHTS, build_model, load_model, require_model_folder, trainable_state
 from vscd_model.modeling.segmenter_encoder import make_resizable
 from vscd_model.postprocess import MIN_AREAS, THRESHOLDS, best_setting, binarize, frame_f1
 from vscd_model.prior_flow import FlowPrior
@@ -52,6 +54,20 @@ confs = {
 }
 confs["smoke-segmenter"] = dict(confs["smoke"], model={"encoder": dict(SEGMENTER_ENCODER, input_size=64),
                                                        "heads": BUNDLED_HEADS})
+# The bundled model continued (--init vscd_model/bundled, its own frozen encoder kept) on a mix with real images
+# (--real ../shared/data/real_train): pairs on the real sweep with objects cut from real photos, no-change
+# stretches of the sweep, real no-change photo sets; ``mix`` is each source's share of the samples.
+confs["bundled-real"] = dict(
+    confs["bundled"],
+    model={"encoder": SEGMENTER_ENCODER, "heads": dict(BUNDLED_HEADS, residual_scale=2)},  # as the bundled runs
+    pairs={"train-default": 24, "train-backdrop": 24, "train-backdrop-nochange": 8, "val-default": 4,
+           "val-backdrop": 4},
+    no_change_scenes=True, mix={"generated": 0.4, "backdrop": 0.35, "no-change": 0.25},
+    iters=1000, lr=3e-4, val_every=200, seed=1)
+confs["smoke-real"] = dict(
+    confs["smoke-segmenter"], pairs={"train-default": 1, "train-backdrop": 1, "val-backdrop": 1},
+    synth={"frames": [4, 6], "size": [96, 72]}, no_change_scenes=True,
+    mix={"generated": 0.4, "backdrop": 0.35, "no-change": 0.25}, iters=4)
 
 
 def make_conf(name: str, encoder: str = "small", sam_checkpoint: Path | None = None, input_size: int | None = None,
@@ -158,20 +174,45 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
             "no_flow_epe": still, "prior_flow_epe": None if prior is None or np.isnan(prior) else prior}
 
 
-def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None) -> dict:
-    """Train (or, from ``init``'s weights, continue training) and write the model folder."""
+def _source(split: str) -> str:
+    return "backdrop" if "backdrop" in split else "generated"
+
+
+def check_real(conf: dict, real: Path | None) -> None:
+    """A conf with real sources needs ``--real`` (checked before any work), one without refuses it."""
+    needs = conf.get("no_change_scenes") or any(_source(s) == "backdrop" for s in conf["pairs"])
+    if needs and real is None:
+        raise InputError("this conf trains on real images: give --real DIR (e.g. ../shared/data/real_train)")
+    if real is not None and not needs:
+        raise InputError("--real goes with a conf that trains on real images (bundled-real, smoke-real)")
+    if needs:
+        data.no_change_scenes(real, "train")
+        backdrop.read_sweep(Path(real) / data.BACKDROP_SWEEP)
+
+
+def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None,
+         real: Path | None = None) -> dict:
+    """Train (or, from ``init``'s weights and with its frozen encoder, continue training) and write the model
+    folder; ``real`` is the real data folder the conf's real sources come from."""
+    check_real(conf, real)
     seed_everything(conf["seed"], conf["threads"])
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = conf["model"]["encoder"]
-    if spec["name"] == "segmenter":  # the frozen encoder ships in the model folder
-        make_resizable(SEGMENTER_DIR / "encoder.onnx", out_dir / spec["onnx"])
-    model = build_model(conf["model"], root=out_dir)
     previous = None
     if init is not None:
-        start, previous = load_model(init)
+        previous = json.loads((require_model_folder(init) / CARD).read_text())
         if previous["model"] != conf["model"]:
             raise InputError(f"{init}: its model settings differ from conf; continue training with the same conf")
+    if spec["name"] == "segmenter":  # the frozen encoder ships in the model folder; continued, it is init's
+        source = Path(init) / spec["onnx"] if init is not None else SEGMENTER_DIR / "encoder.onnx"
+        if init is None:
+            make_resizable(source, out_dir / spec["onnx"])
+        elif source.resolve() != (out_dir / spec["onnx"]).resolve():
+            shutil.copyfile(source, out_dir / spec["onnx"])
+    model = build_model(conf["model"], root=out_dir)
+    if init is not None:
+        start, _ = load_model(init)
         model.load_state_dict(trainable_state(start), strict=False)
     encoder, key = None, ""
     if model.encoder.frozen:  # tokens computed once per frame and cached with the packed pairs
@@ -180,13 +221,26 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         key = hashlib.sha1(blob + ((out_dir / spec["onnx"]).read_bytes() if "onnx" in spec else b"")).hexdigest()[:12]
     size = spec["input_size"]
     t0 = time.perf_counter()
-    splits = {name: data.pack_all(data.generate_split(name, n, cache, conf.get("synth"), progress), size, cache,
-                                  encoder, key, progress)
+    splits = {name: data.pack_all(data.generate_split(name, n, cache, conf.get("synth"), progress, real), size,
+                                  cache, encoder, key, progress)
               for name, n in conf["pairs"].items()}
-    train = [p for name, ps in splits.items() if name.startswith("train") for p in ps]
+    sources = {name: _source(name) for name in splits}
+    if conf.get("no_change_scenes"):
+        splits["train-no-change-photos"] = [p for scene in data.no_change_scenes(real, "train")
+                                            for p in data.pack_no_change(scene, size, cache, encoder, key)]
+        sources["train-no-change-photos"] = "no-change"
+    for name in splits:
+        if name == "train-backdrop-nochange":
+            sources[name] = "no-change"
+    train = [(sources[name], p) for name, ps in splits.items() if name.startswith("train") for p in ps]
     val = [p for name, ps in splits.items() if name.startswith("val") for p in ps]
     data_s = time.perf_counter() - t0
-    sampler = data.KeyframeSampler(train, conf["query_frames"], conf["ref_frames"], conf["seed"])
+    weights = None
+    if "mix" in conf:  # each source its share of the samples, spread evenly over its pairs
+        counts = {src: sum(1 for s, _ in train if s == src) for src in conf["mix"]}
+        weights = [conf["mix"][src] / counts[src] for src, _ in train]
+    sampler = data.KeyframeSampler([p for _, p in train], conf["query_frames"], conf["ref_frames"], conf["seed"],
+                                   weights)
     last = {}
 
     def step():
@@ -226,8 +280,10 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         "val_prior_flow_epe": calibration["prior_flow_epe"],
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
                    for name, n in conf["pairs"].items()},
+        **({"no_change_photos": [str(Path(s).name) for s in data.no_change_scenes(real, "train")]}
+           if conf.get("no_change_scenes") else {}),
         "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight",
-                                       "flow_weight", "seed")},
+                                       "flow_weight", "seed", "mix") if k in conf},
         "best_val_f1": round(best, 4), "history": history,
         "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
         "parameters": sum(p.numel() for p in model.parameters()),

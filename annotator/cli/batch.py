@@ -227,7 +227,7 @@ def add_commands(sub, bench) -> None:
 
     p = what.add_parser("score", help="VSCDNet's predictions for every labelled pair, scored over the set")
     p.add_argument("--labels", type=Path, required=True, help="the --out folder of 'annotate batch pair'")
-    p.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
+    p.add_argument("--model", default="bundled", help=opt.VSCD_MODEL_HELP)
     p.add_argument("--out", type=Path, help="keep the predictions here (one sub-folder per pair)")
     opt.add_keyframes(p)
     opt.add_precision(p)

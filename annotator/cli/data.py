@@ -13,10 +13,17 @@ from annotator.errors import InputError
 def synth_conf(args):
     from annotator.synth import generate
 
-    return generate.make_conf(args.preset, frames=args.frames, changes=args.changes, size=args.size,
-                              format=args.format, viewpoint=args.viewpoint, lighting_change=args.lighting_change,
-                              aux_perturbation=args.aux_perturbation, noise_std=args.noise,
-                              motion_blur=args.motion_blur, jpeg_quality=args.jpeg_quality)
+    backdrop = getattr(args, "backdrop", None)
+    if backdrop is None and (getattr(args, "cutouts", None) or getattr(args, "split", None)):
+        raise InputError("--cutouts and --split go with --backdrop DIR (a real RGB-D sweep)")
+    if backdrop is not None and args.preset not in ("default", "backdrop"):
+        raise InputError(f"--preset {args.preset} makes procedural rooms; --backdrop DIR draws on a real sweep: "
+                         "give one of them")
+    return generate.make_conf(args.preset, backdrop=backdrop, cutouts=getattr(args, "cutouts", None),
+                              split=getattr(args, "split", None) or "train", frames=args.frames,
+                              changes=args.changes, size=args.size, format=args.format, viewpoint=args.viewpoint,
+                              lighting_change=args.lighting_change, aux_perturbation=args.aux_perturbation,
+                              noise_std=args.noise, motion_blur=args.motion_blur, jpeg_quality=args.jpeg_quality)
 
 
 def cmd_synth(args) -> None:
@@ -95,6 +102,15 @@ def add_commands(sub, bench) -> None:
                                    "exact change masks, depth, instances and poses.")
     p.add_argument("--out", type=Path, required=True, help="output folder (pair_0000, pair_0001, ...)")
     add_synth_options(p)
+    p.add_argument("--backdrop", type=Path, metavar="DIR",
+                   help="draw the changes on a real RGB-D sweep with poses (7-Scenes layout, e.g. "
+                        "../shared/data/real_train/redkitchen): real frames, objects cut from real photos")
+    p.add_argument("--cutouts", type=Path, metavar="DIR",
+                   help="with --backdrop: the real photos with masks to cut objects from (coco128_seg/, "
+                        "davis2016/; default: the sweep's parent folder)")
+    p.add_argument("--split", choices=["train", "test"],
+                   help="with --backdrop: the sweep's training part, or its held-out part with held-out photos "
+                        "(default train)")
     p.add_argument("--export-paper", type=Path, metavar="ROOT", help="also export to the paper's code layout")
     opt.add_force(p)
     p.set_defaults(func=cmd_synth)

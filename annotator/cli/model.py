@@ -84,7 +84,8 @@ def cmd_train_model(args) -> None:
     opt.check_output(args.out, [] if continued_here else [args.init], kind="train model",
                      force=args.force or continued_here)
     conf = train.make_conf(args.conf, args.encoder, args.sam_checkpoint, args.input_size, args.iters, args.lr)
-    info = train.main(conf, args.out, args.cache, progress=not args.quiet, init=args.init)
+    train.check_real(conf, args.real)
+    info = train.main(conf, args.out, args.cache, progress=not args.quiet, init=args.init, real=args.real)
     write_manifest(args.out, "train model")
     print(f"trained in {info['train_seconds']:.0f} s (+{info['data_seconds']:.0f} s data); best validation F1 "
           f"{info['best_val_f1']:.3f}; wrote {args.out}/weights.pt, {args.out}/model.json")
@@ -93,6 +94,14 @@ def cmd_train_model(args) -> None:
 def cmd_eval_model(args) -> None:
     from vscd_model import evaluate
 
+    if args.no_change:
+        if not args.real_train:
+            raise InputError("--no-change needs --real-train DIR (the folder holding hope_nochange/)")
+        result = evaluate.evaluate_no_change(args.model, args.real_train, args.no_change, args.precision)
+        if not args.json:
+            print(evaluate.no_change_table(result))
+        print(json.dumps(result))
+        return
     if args.real:  # the real dev protocol only
         if args.overlays:
             opt.check_output(args.overlays, [args.real, args.real_images])
@@ -104,7 +113,8 @@ def cmd_eval_model(args) -> None:
         return
     with opt.work_folder(args.work) as work:
         result = evaluate.main(args.model, args.preset, args.seed, args.pairs, work, args.cache,
-                               args.keyframes, progress=not args.quiet, precision=args.precision)
+                               args.keyframes, progress=not args.quiet, precision=args.precision,
+                               real=args.real_train)
     if not args.json:
         print(evaluate.table(result))
     print(json.dumps(result))
@@ -155,7 +165,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
     p.add_argument("--query", type=Path, required=True, help="query video or image folder")
     p.add_argument("--out", type=Path, required=True,
                    help="output folder: new, empty, or an earlier prediction (replaced when complete)")
-    p.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
+    p.add_argument("--model", default="bundled", help=opt.VSCD_MODEL_HELP)
     opt.add_keyframes(p)
     opt.add_precision(p)
     p.add_argument("--threshold", type=opt.PROBABILITY,
@@ -176,7 +186,10 @@ def add_commands(sub, train, evaluate, bench) -> None:
     t.add_argument("--sam-checkpoint", type=Path, help="sam_vit_b_01ec64.pth (with --encoder sam_vit_b; kept frozen)")
     t.add_argument("--input-size", type=opt.integer(64, 2048),
                    help="input resolution of the SAM encoder (default 1024)")
-    t.add_argument("--init", type=Path, help="continue training from this model folder (same settings)")
+    t.add_argument("--init", type=Path, help="continue training from this model folder (same settings, its encoder)")
+    t.add_argument("--real", type=Path, metavar="DIR",
+                   help="the real training data (redkitchen/, coco128_seg/, davis2016/, hope_nochange/; e.g. "
+                        "../shared/data/real_train) for the confs that train on real images")
     t.add_argument("--iters", type=opt.COUNT, help="training steps (default: the conf's)")
     t.add_argument("--lr", type=opt.number(0, 1, lo_open=True), help="peak learning rate (default: the conf's)")
     opt.add_force(t)
@@ -184,7 +197,7 @@ def add_commands(sub, train, evaluate, bench) -> None:
 
     e = evaluate.add_parser("model", help="VSCDNet, its ablations and the image baseline on held-out generated pairs")
     opt.add_held_out_pairs(e, 6)
-    e.add_argument("--model", default="bundled", help="'bundled' or a folder written by 'annotate train model'")
+    e.add_argument("--model", default="bundled", help=opt.VSCD_MODEL_HELP)
     opt.add_keyframes(e)
     e.add_argument("--work", type=Path, help="keep test pairs and predictions here (reruns reuse the pairs)")
     opt.add_cache(e, "vscd", "validation pairs for the baseline's tuning")
@@ -193,6 +206,12 @@ def add_commands(sub, train, evaluate, bench) -> None:
                         "(e.g. ../shared/data/real)")
     e.add_argument("--real-images", type=Path, help="the ObChange rooms (default: REAL/obchange)")
     e.add_argument("--overlays", type=Path, help="with --real: save each frame's prediction overlays here")
+    e.add_argument("--real-train", type=Path, metavar="DIR",
+                   help="the real training data folder (e.g. ../shared/data/real_train): the sweep --preset backdrop "
+                        "draws its held-out test pairs on, the photo sets of --no-change")
+    e.add_argument("--no-change", choices=["test", "train"],
+                   help="instead: the real no-change photo sets (DIR/hope_nochange), the scenes held out of "
+                        "training (test) or trained on; the share of query frames with any mark")
     opt.add_precision(e)
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_model)

@@ -155,6 +155,8 @@ def add_warp(p: argparse.ArgumentParser, default: str = "auto") -> None:
               "how disappeared objects reach the query")
 
 SEED = integer(0, 2**32 - 1)
+VSCD_MODEL_HELP = ("'bundled' (generated pairs only), 'bundled-real' (continued on real images) or a folder written "
+                   "by 'annotate train model'")
 COUNT = integer(1, 100_000)
 PROBABILITY = number(0.0, 1.0)
 SHARE = number(0.0, 1.0, hi_open=True)

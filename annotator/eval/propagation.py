@@ -20,12 +20,12 @@ from tqdm import tqdm
 
 from annotator import ingest
 from annotator.errors import InputError
+from annotator.io import real_photos
 from annotator.io.atomic import write_image
 from annotator.label import propagate
 from annotator.label.prompts import FramePrompt, ObjectPrompt
 from annotator.matching import chain, features
 from annotator.metrics import iou
-from annotator.segment import real_data
 from annotator.segment.predictor import Predictor
 
 
@@ -48,8 +48,8 @@ def evaluate_video(conf: dict, predictor: Predictor, root: Path, video: str, wor
                    overlays: Path | None = None, overlay_every: int = 10, progress: bool = True) -> dict:
     """J of one DAVIS video (``root/JPEGImages/<video>``); ``work`` holds its ingested frames and features (reused
     on a rerun)."""
-    frame_paths, mask_paths = real_data.davis_video(root, video)
-    gts = [real_data.read_mask(p) for p in mask_paths]
+    frame_paths, mask_paths = real_photos.davis_video(root, video)
+    gts = [real_photos.read_mask(p) for p in mask_paths]
     frames = ingest.main(chain.confs["default"]["ingest"], root / "JPEGImages" / video, work, name=video,
                          progress=False)
     t = time.perf_counter()
@@ -76,13 +76,13 @@ def evaluate_video(conf: dict, predictor: Predictor, root: Path, video: str, wor
             "stops": track.stops, "seconds": round(seconds, 2), "fps": round(len(gts) / seconds, 2),
             "feature_seconds": round(feature_seconds, 2),
             "size": [w, h], "working_size": list(frames.size),
-            "held_out": video in real_data.DAVIS_HELD_OUT}
+            "held_out": video in real_photos.DAVIS_HELD_OUT}
 
 
 def main(conf: dict, model: str, root: Path, work: Path, videos: list[str] | None = None,
          overlays: Path | None = None, progress: bool = True) -> dict:
     """J of each video of a DAVIS folder (all, or ``videos``) and their mean."""
-    names = real_data.davis_videos(root)
+    names = real_photos.davis_videos(root)
     chosen = videos or names
     unknown = sorted(set(chosen) - set(names))
     if unknown:

@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from annotator.errors import InputError
+from annotator.io import real_photos
 from annotator.io.atomic import write_image
 from annotator.metrics import iou
 from annotator.segment import data, prompt_region, real_data
@@ -213,7 +214,7 @@ def evaluate_photos(model: str, root: Path, overlays: Path | None = None, refine
     coco = root / "coco128_seg"
 
     def photo_samples():
-        for path in real_data.coco_images(coco)[-real_data.COCO_HELD_OUT:]:
+        for path in real_photos.coco_images(coco, "held-out"):
             frame = real_data.coco_frame(coco, path)
             for k in data.segmentable_ids(frame.instance, MIN_PHOTO_OBJECT):
                 gt = frame.instance == k
@@ -221,10 +222,10 @@ def evaluate_photos(model: str, root: Path, overlays: Path | None = None, refine
 
     def first_frames():
         davis = root / "davis2016"
-        for video in real_data.davis_videos(davis):
-            frames, masks = real_data.davis_video(davis, video)
-            gt = real_data.read_mask(masks[0])
-            held = "*" if video in real_data.DAVIS_HELD_OUT else ""
+        for video in real_photos.davis_videos(davis):
+            frames, masks = real_photos.davis_video(davis, video)
+            gt = real_photos.read_mask(masks[0])
+            held = "*" if video in real_photos.DAVIS_HELD_OUT else ""
             rgb = cv2.imread(str(frames[0]))[..., ::-1].copy()
             yield BoxSample(f"davis/{video}{held}", rgb, gt, data.bbox(gt) + np.float32([0, 0, 1, 1]))
 

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 
 from annotator.errors import CACHE_ERRORS, InputError, warn
 from annotator.io.atomic import atomic_file, write_json
+from annotator.io import real_photos
 from annotator.segment import data, real_data
 from annotator.segment.export import export, import_onnx
 from annotator.segment.prompt_region import BOX_MARGIN
@@ -231,8 +232,8 @@ def check_real(conf: dict, real: Path | None) -> None:
     if real is None:
         raise InputError("this --conf learns from real photos: give their folder with --real DIR "
                          "(e.g. ../shared/data/real_train, with coco128_seg/ and davis2016/)")
-    real_data.coco_images(real / "coco128_seg")
-    real_data.davis_videos(real / "davis2016")
+    real_photos.coco_images(real / "coco128_seg")
+    real_photos.davis_videos(real / "davis2016")
 
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None,
@@ -260,7 +261,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     real_conf, real_counts = conf.get("real"), {}
     if real_conf:  # real photos mixed in; the checkpoint is chosen on generated and held-out real crops alike
         real_train, real_val = (real_data.real_frames(real, split, real_conf["davis_every"])
-                                for split in real_data.SPLITS)
+                                for split in real_photos.SPLITS)
         real_counts = {"real_train_frames": len(real_train), "real_held_out_frames": len(real_val)}
         photos = data.CropSampler(real_train, conf["crop"], conf["prompts"], seed=conf["seed"] + 3,
                                   min_area=real_conf["min_area"], fit_large=real_conf["fit_large"])

@@ -27,17 +27,18 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from annotator.geometry import PinholeCamera
 from annotator.errors import CACHE_ERRORS, InputError
-from annotator.io.atomic import atomic_dir, write_image, write_json
+from annotator.io.atomic import atomic_dir, write_json
 from annotator.io.labels import LabelWriter
+from annotator.synth import backdrop as backdrop_module
 from annotator.synth import nuisance, trajectory
 from annotator.synth.layout import Room, make_room, populate
 from annotator.synth.render import Lighting, SceneGeometry, rasterize, shade
+from annotator.synth.writer import RecordingWriter, save_maps
 
 GENERATOR_VERSION = 1
 RECORDINGS = ("reference", "query", "auxiliary")
@@ -59,14 +60,37 @@ confs = {
         "lighting_change": 1.0, "noise_std": 3.0, "motion_blur": 0.2, "jpeg_quality": 60,
         "format": "video",
     },
+    "backdrop": {  # on a real RGB-D sweep (annotate synth --backdrop DIR; annotator.synth.backdrop)
+        "size": [320, 240], "fps": 7.5,  # every 4th frame of a 30 fps 7-Scenes sweep
+        "frames": [30, 50], "changes": [2, 6], "objects": [4, 8], "heights_m": [0.12, 0.35],
+        "lighting_change": 0.15, "noise_std": 1.0, "jpeg_quality": 0, "format": "video",
+        "backdrop": None,  # {"sweep": DIR, "cutouts": DIR, "split": "train" | "test"}, set by make_conf
+    },
 }
 
 
-def make_conf(preset: str = "default", **overrides) -> dict:
-    """A preset with overrides (None values are ignored)."""
+def make_conf(preset: str = "default", backdrop: Path | None = None, cutouts: Path | None = None,
+              split: str = "train", **overrides) -> dict:
+    """A preset with overrides (None values are ignored); ``backdrop`` (a real RGB-D sweep) selects the
+    ``backdrop`` preset, its objects cut from the photos under ``cutouts`` (default: beside the sweep)."""
+    if backdrop is not None:
+        preset = "backdrop"
     conf = copy.deepcopy(confs[preset])
     conf["preset"] = preset
+    unknown = sorted(k for k, v in overrides.items() if v is not None and k not in conf)
+    if unknown:
+        raise InputError(f"{', '.join(unknown)}: not a setting of the {preset!r} preset")
     conf.update({k: v for k, v in overrides.items() if v is not None})
+    if preset == "backdrop":
+        if backdrop is None:
+            raise InputError("the backdrop preset draws on a real RGB-D sweep: give --backdrop DIR "
+                             "(e.g. ../shared/data/real_train/redkitchen)")
+        backdrop = Path(backdrop).resolve()
+        cutouts = Path(cutouts).resolve() if cutouts is not None else backdrop.parent
+        backdrop_module.read_sweep(backdrop)  # both refused here, before any work, when they are not what is read
+        backdrop_module.cutout_sources(cutouts, "train")
+        conf["backdrop"] = {"sweep": str(backdrop), "cutouts": str(cutouts), "split": split,
+                            "version": backdrop_module.BACKDROP_VERSION}
     return conf
 
 
@@ -78,38 +102,6 @@ def pair_seed(seed: int, index: int) -> np.random.SeedSequence:
 def _conf_hash(conf: dict, seed: int, index: int) -> str:
     blob = json.dumps({"conf": conf, "seed": seed, "index": index, "v": GENERATOR_VERSION}, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
-
-
-class _RecordingWriter:
-    def __init__(self, root: Path, name: str, fmt: str, fps: float, size: tuple[int, int]):
-        self.fmt = fmt
-        if fmt == "video":
-            self.path = root / f"{name}.mp4"
-            self.video = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, tuple(size))
-            if not self.video.isOpened():
-                raise RuntimeError("OpenCV cannot write mp4 video here; use format=frames")
-        else:
-            self.path = root / name
-            self.path.mkdir()
-        self.n = 0
-
-    def write(self, rgb: np.ndarray) -> None:
-        if self.fmt == "video":
-            self.video.write(np.ascontiguousarray(rgb[..., ::-1]))
-        else:
-            write_image(self.path / f"{self.n:06d}.png", rgb)
-        self.n += 1
-
-    def close(self) -> None:
-        if self.fmt == "video":
-            self.video.release()
-
-
-def _save_maps(gt: Path, rec: str, i: int, depth: np.ndarray, instance: np.ndarray) -> None:
-    mm = np.where(np.isfinite(depth), np.round(depth * 1000), 0).clip(0, 65535).astype(np.uint16)
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 6]  # ~3x smaller than OpenCV's default level, ~5 ms a map
-    write_image(gt / "depth" / rec / f"{i:06d}.png", mm, png)
-    write_image(gt / "instance" / rec / f"{i:06d}.png", instance.astype(np.uint16), png)
 
 
 @dataclasses.dataclass
@@ -179,7 +171,7 @@ def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool)
     recordings = {}
     for rec in RECORDINGS:
         geometry = SceneGeometry(room.solids(rec))
-        writer = _RecordingWriter(out, rec, conf["format"], conf["fps"], tuple(conf["size"]))
+        writer = RecordingWriter(out, rec, conf["format"], conf["fps"], tuple(conf["size"]))
         P = poses[rec]
         for i in tqdm(range(len(P)), desc=f"pair {index:04d} {rec}", leave=False, disable=not progress):
             buf = rasterize(camera, P[i], geometry)
@@ -187,10 +179,10 @@ def _generate_pair(conf: dict, seed: int, index: int, out: Path, progress: bool)
             if conf["motion_blur"] > 0 and i + 1 < len(P):
                 rgb = nuisance.motion_blur(rgb, camera, P[i], P[i + 1], buf.depth, conf["motion_blur"])
             writer.write(nuisance.sensor(rgb, noise_rng, conf["noise_std"], conf["jpeg_quality"]))
-            _save_maps(gt, rec, i, buf.depth, buf.instance)
+            save_maps(gt, rec, i, buf.depth, buf.instance)
             if rec == "query":  # composite the auxiliary-only objects: the all-objects view
                 rasterize(camera, P[i], only_in_aux, into=buf)
-                _save_maps(gt, "query_auxiliary_state", i, buf.depth, buf.instance)
+                save_maps(gt, "query_auxiliary_state", i, buf.depth, buf.instance)
                 labels.add(i, changed_lut[buf.instance])
         writer.close()
         recordings[rec] = {"path": writer.path.name, "frames": len(P), "fps": conf["fps"],
@@ -238,7 +230,14 @@ def generate_one(conf: dict, out_dir: Path, seed: int, index: int, force: bool =
         return final
     t0 = time.perf_counter()
     with atomic_dir(final, "synth", force) as tmp:
-        meta = _generate_pair(conf, seed, index, tmp, progress)
+        if conf["preset"] == "backdrop":
+            meta = {"generator": f"vscd-annotator synth backdrop v{backdrop_module.BACKDROP_VERSION}", "seed": seed,
+                    "pair": index, "conf": conf, "conf_hash": _conf_hash(conf, seed, index),
+                    **backdrop_module.generate_pair(conf, pair_seed(seed, index), tmp, progress,
+                                                    f"synthetic ground truth on a real backdrop (annotate synth "
+                                                    f"--backdrop, seed {seed}, pair {index})")}
+        else:
+            meta = _generate_pair(conf, seed, index, tmp, progress)
         write_json(tmp / "meta.json", meta)
     if progress:
         c = meta["changes"]

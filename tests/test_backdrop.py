@@ -1,0 +1,170 @@
+"""Generated pairs on a real RGB-D sweep (``annotate synth --backdrop``): the labels follow the generator's
+definition, the sensor depth hides what is behind the scene, the recordings are stretches of the sweep that
+keep the held-out part out of training, and VSCDNet's training takes the pairs and the no-change sets."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from annotator.cli import main as cli
+from annotator.errors import InputError
+from annotator.geometry import PinholeCamera, project
+from annotator.io.labels import LabelSet
+from annotator.io.recording import open_recording
+from annotator.synth import backdrop, generate
+from real_layouts import make_real_train, make_sweep
+from vscd_model import data, train
+
+SIZE = (160, 120)
+
+
+@pytest.fixture(scope="module")
+def real(tmp_path_factory):
+    """A real_train-like folder: the sweep as redkitchen/, COCO and DAVIS photos, no-change photo sets."""
+    root = make_real_train(tmp_path_factory.mktemp("backdrop") / "real_train")
+    make_sweep(root / "redkitchen", frames=80, size=SIZE)
+    rng = np.random.default_rng(0)
+    for s in range(data.NOCHANGE_TRAIN_SCENES + 1):
+        scene = root / "hope_nochange" / f"scene_{s:04d}"
+        scene.mkdir(parents=True)
+        base = rng.integers(0, 256, (9, 12, 3)).astype(np.uint8)
+        for j in range(3):  # one scene under three lightings
+            photo = cv2.resize(np.clip(base * (0.7 + 0.3 * j), 0, 255).astype(np.uint8), SIZE)
+            cv2.imwrite(str(scene / f"{j:04d}_rgb.jpg"), photo)
+    return root
+
+
+@pytest.fixture(scope="module")
+def pair(real, tmp_path_factory):
+    conf = generate.make_conf(backdrop=real / "redkitchen", cutouts=real, size=list(SIZE), frames=[4, 5],
+                              changes=[3, 3], objects=[5, 5], noise_std=0.0, lighting_change=0.0,
+                              format="frames")  # lossless: the pixel checks below see what was drawn
+    (pair,) = generate.main(conf, tmp_path_factory.mktemp("pairs"), pairs=1, seed=2, progress=False)
+    return pair
+
+
+def _frames(pair, rec):
+    return [f for _, f in open_recording(pair / rec).frames()]
+
+
+def test_labels_are_the_changed_objects_of_the_all_objects_state(pair, real):
+    """The cut-outs are blue on a grey floor: a query pixel labelled as an appeared object is drawn (blue) in the
+    query, one labelled as a disappeared object is the bare floor there, and every label pixel lies inside the
+    projection of its object's 3-D box (with the query camera of cameras.json)."""
+    meta = json.loads((pair / "meta.json").read_text())
+    kinds = {o["id"]: o["change"] for o in meta["objects"] if o["change"]}
+    assert sorted(set(kinds.values())) == ["appeared", "disappeared"]
+    sweep = backdrop.read_sweep(real / "redkitchen")
+    cams = json.loads((pair / "gt" / "cameras.json").read_text())
+    camera = PinholeCamera.from_dict(cams["camera"])
+    labels = LabelSet.open(pair / "gt")
+    seen = {"appeared": 0, "disappeared": 0}
+    for k, (frame, i) in enumerate(zip(_frames(pair, "query"), meta["recordings"]["query"]["sweep_frames"])):
+        bare = sweep.rgb(i, SIZE).astype(int)
+        blue = (frame[..., 2].astype(int) - frame[..., 0] > 60)
+        assert not (bare[..., 2] - bare[..., 0] > 60).any()
+        ids = np.asarray(labels.instances(k))
+        assert np.array_equal(labels.mask(k), ids > 0)
+        for oid, kind in kinds.items():
+            px = ids == oid
+            if not px.any():
+                continue
+            inner = cv2.erode(px.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # off the soft edge
+            if kind == "appeared":
+                assert blue[inner].mean() > 0.95
+            else:
+                assert not blue[inner].any() and np.abs(frame[inner].astype(int) - bare[inner]).max() < 25
+            seen[kind] += int(px.sum())
+            obj = next(o for o in meta["objects"] if o["id"] == oid)
+            corners = np.array(np.meshgrid(*zip(obj["box_min"], obj["box_max"]))).T.reshape(-1, 3)
+            uv, _ = project(camera, np.array(cams["query"][k]), corners)
+            ys, xs = np.nonzero(px)
+            assert xs.min() >= uv[:, 0].min() - 1 and xs.max() <= uv[:, 0].max() + 1
+            assert ys.min() >= uv[:, 1].min() - 1 and ys.max() <= uv[:, 1].max() + 1
+    assert seen["appeared"] > 100 and seen["disappeared"] > 100
+    # the reference shows the disappeared objects and none that appeared
+    ref_ids = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in (pair / "gt" / "instance" / "reference").glob("*.png")]
+    shown = set(np.unique(np.concatenate([r.ravel() for r in ref_ids]))) - {1000}
+    assert {o for o, k in kinds.items() if k == "disappeared"} <= shown
+    assert not {o for o, k in kinds.items() if k == "appeared"} & shown
+
+
+def test_the_sensor_depth_hides_what_is_behind_the_scene():
+    """A cut-out 1.2 m ahead, the scene 2 m away but 0.5 m in the left half: it shows only in the right half,
+    there exactly where it shows with nothing in front."""
+    camera = PinholeCamera(100.0, 100.0, 79.5, 59.5, 160, 120)
+    cut = backdrop.Cutout(np.full((40, 40, 3), 200, np.uint8), np.ones((40, 40), np.float32), "test")
+    obj = backdrop.PlacedObject(1, cut, np.array([0.0, 0.3, 1.2]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]),
+                                0.6, 0.6)
+    scene = np.full((120, 160), 2.0, np.float32)
+    scene[:, :80] = 0.5
+
+    def shown(depth):
+        inst = np.zeros(depth.shape, np.uint16)
+        n = backdrop.draw(obj, camera, np.eye(4), np.zeros((120, 160, 3), np.uint8), depth,
+                          np.full(depth.shape, np.inf, np.float32), inst)
+        return n, inst == 1
+
+    n, front = shown(scene)
+    whole = shown(np.zeros_like(scene))[1]  # no depth known: nothing in front
+    assert n == front.sum() > 0 and not front[:, :80].any()
+    assert np.array_equal(front, whole & (np.arange(160) >= 80)[None])
+
+
+def test_stretches_keep_the_held_out_windows_out_of_training(real):
+    sweep = backdrop.read_sweep(real / "redkitchen")
+    index, overlap = backdrop.sweep_overlap(str(sweep.root))
+    windows = backdrop.split_windows(len(sweep), index, overlap)
+    held = np.zeros(len(sweep), bool)
+    for a, b in windows.values():
+        held[a:b] = True
+    assert windows["query"] == (64, 80)
+    for seed in range(4):
+        for split in ("train", "test"):
+            s = backdrop.choose_stretches(np.random.default_rng(seed), len(sweep), index, overlap, split, (4, 5))
+            assert np.array_equal(s.auxiliary, s.query + 1) and np.all(np.diff(s.query) == 2)
+            assert min(abs(s.reference[:, None] - s.query[None]).min(), 99) >= backdrop.MIN_GAP
+            frames = np.concatenate([s.reference, s.query, s.auxiliary])
+            assert held[frames].all() if split == "test" else not held[frames].any()
+            if split == "test":
+                assert ((s.query >= windows["query"][0]) & (s.query < windows["query"][1])).all()
+
+
+def test_vscdnet_trains_on_backdrop_pairs_and_no_change_photos(pair, real, tmp_path):
+    packed = data.pack(pair, 64, tmp_path / "cache")
+    labels = LabelSet.open(pair / "gt")
+    assert packed.masks.shape[0] == len(labels.frames) and packed.masks.max() > 0
+    assert 0 < packed.overlap.max() <= 1  # the stretches see the same floor
+    no_change = data.pack_no_change(real / "hope_nochange" / "scene_0000", 64, tmp_path / "cache")
+    assert len(no_change) == 3 * 2 and all(p.masks.max() == 0 and len(p.ref) == 1 for p in no_change)
+    out = tmp_path / "model"
+    assert cli(["-q", "train", "model", "--conf", "smoke-real", "--out", str(out), "--cache", str(tmp_path / "cache"),
+         "--real", str(real)]) == 0
+    info = json.loads((out / "model.json").read_text())
+    assert info["splits"]["train-backdrop"]["preset"] == "backdrop"
+    assert info["no_change_photos"] == [f"scene_{s:04d}" for s in range(data.NOCHANGE_TRAIN_SCENES)]
+    with pytest.raises(InputError, match="--real"):
+        train.check_real(train.confs["smoke-real"], None)
+
+
+def test_synth_backdrop_options_are_checked(real, tmp_path, capsys):
+    for argv, words in ((["--backdrop", str(real / "redkitchen"), "--viewpoint", "0.3"], "viewpoint"),
+                        (["--split", "test"], "--backdrop"),
+                        (["--backdrop", str(real / "redkitchen"), "--preset", "hard"], "--preset"),
+                        (["--backdrop", str(tmp_path)], "7-Scenes")):
+        assert cli(["synth", "--out", str(tmp_path / "out"), *argv]) != 0
+        assert words in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_model_continued_on_real_images_ships_beside_the_default():
+    from vscd_model.build import load_model, model_dir
+
+    _, info = load_model("bundled-real")
+    _, default = load_model("bundled")
+    assert info["model"]["encoder"] == default["model"]["encoder"] and "train-backdrop" in info["splits"]
+    encoder = [(model_dir(m) / "encoder.onnx").read_bytes() for m in ("bundled-real", "bundled")]
+    assert encoder[0] == encoder[1]  # the frozen backbone it was continued with
+    assert "non-commercial" in (model_dir("bundled-real") / "MODEL_CARD.md").read_text()
