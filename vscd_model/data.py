@@ -55,11 +55,16 @@ def generate_split(split: str, pairs: int, cache: Path, synth: dict | None = Non
         if real is None:
             raise InputError(f"the {split} pairs are drawn on real frames: give --real DIR "
                              "(e.g. ../shared/data/real_train)")
-        overrides = {k: v for k, v in overrides.items() if k in generate.confs["backdrop"]}
-        conf = generate.make_conf(preset, backdrop=Path(real) / BACKDROP_SWEEP, cutouts=real, **overrides)
+        conf = backdrop_conf(real, "train", **{k: v for k, v in overrides.items() if k in generate.confs["backdrop"]})
     else:
         conf = generate.make_conf(preset, **overrides)
     return generate.main(conf, cache / "pairs" / split, pairs=pairs, seed=seed, progress=progress)
+
+
+def backdrop_conf(real: Path, split: str, **overrides) -> dict:
+    """The generator's conf for pairs on the sweep of the real data folder ``real``, objects cut from its photos."""
+    return generate.make_conf("backdrop", backdrop=Path(real) / BACKDROP_SWEEP, cutouts=real, split=split,
+                              **overrides)
 
 
 def no_change_scenes(real: Path, split: str) -> list[Path]:
@@ -73,10 +78,10 @@ def no_change_scenes(real: Path, split: str) -> list[Path]:
 
 
 def scene_photos(scene: Path) -> list[np.ndarray]:
-    photos = sorted(p for p in Path(scene).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    photos = [f for _, f in open_recording(Path(scene)).frames()]
     if len(photos) < 2:
         raise InputError(f"{scene}: {len(photos)} photo(s); a no-change set needs two or more of one scene")
-    return [f for _, f in open_recording(Path(scene)).frames()]
+    return photos
 
 
 @dataclass

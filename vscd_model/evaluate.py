@@ -90,7 +90,7 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
         if real is None:
             raise InputError("--preset backdrop draws on the real sweep: give --real-train DIR "
                              "(e.g. ../shared/data/real_train)")
-        conf = generate.make_conf(preset, backdrop=Path(real) / data.BACKDROP_SWEEP, cutouts=real, split="test")
+        conf = data.backdrop_conf(real, "test")
     else:
         conf = generate.make_conf(preset)
     test = generate.main(conf, work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed, progress=progress)

@@ -29,7 +29,7 @@ from annotator.segment.onnx_models import BUNDLED_DIR as SEGMENTER_DIR
 from annotator.training import bce_dice, fit, seed_everything
 from vscd_model import data, transforms
 from annotator.synth import backdrop
-from vscd_model.build import CARD, WEIGHTS, build_model, load_model, require_model_folder, trainable_state
+from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
 from vscd_model.modeling.segmenter_encoder import make_resizable
 from vscd_model.postprocess import MIN_AREAS, THRESHOLDS, best_setting, binarize, frame_f1
 from vscd_model.prior_flow import FlowPrior
@@ -175,12 +175,15 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
 
 
 def _source(split: str) -> str:
-    return "backdrop" if "backdrop" in split else "generated"
+    """The share of ``mix`` a split's pairs draw from."""
+    if "nochange" in split:
+        return "no-change"
+    return "backdrop" if data.SPLITS[split][1] == "backdrop" else "generated"
 
 
 def check_real(conf: dict, real: Path | None) -> None:
     """A conf with real sources needs ``--real`` (checked before any work), one without refuses it."""
-    needs = conf.get("no_change_scenes") or any(_source(s) == "backdrop" for s in conf["pairs"])
+    needs = conf.get("no_change_scenes") or any(data.SPLITS[s][1] == "backdrop" for s in conf["pairs"])
     if needs and real is None:
         raise InputError("this conf trains on real images: give --real DIR (e.g. ../shared/data/real_train)")
     if real is not None and not needs:
@@ -199,9 +202,9 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = conf["model"]["encoder"]
-    previous = None
+    start = previous = None
     if init is not None:
-        previous = json.loads((require_model_folder(init) / CARD).read_text())
+        start, previous = load_model(init)
         if previous["model"] != conf["model"]:
             raise InputError(f"{init}: its model settings differ from conf; continue training with the same conf")
     if spec["name"] == "segmenter":  # the frozen encoder ships in the model folder; continued, it is init's
@@ -211,8 +214,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         elif source.resolve() != (out_dir / spec["onnx"]).resolve():
             shutil.copyfile(source, out_dir / spec["onnx"])
     model = build_model(conf["model"], root=out_dir)
-    if init is not None:
-        start, _ = load_model(init)
+    if start is not None:
         model.load_state_dict(trainable_state(start), strict=False)
     encoder, key = None, ""
     if model.encoder.frozen:  # tokens computed once per frame and cached with the packed pairs
@@ -229,9 +231,6 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         splits["train-no-change-photos"] = [p for scene in data.no_change_scenes(real, "train")
                                             for p in data.pack_no_change(scene, size, cache, encoder, key)]
         sources["train-no-change-photos"] = "no-change"
-    for name in splits:
-        if name == "train-backdrop-nochange":
-            sources[name] = "no-change"
     train = [(sources[name], p) for name, ps in splits.items() if name.startswith("train") for p in ps]
     val = [p for name, ps in splits.items() if name.startswith("val") for p in ps]
     data_s = time.perf_counter() - t0
