@@ -165,23 +165,23 @@ def finished(folder: Path, key: str) -> dict | None:
 # --- the three batch jobs -----------------------------------------------------------------------------------------
 
 
-def _label_pair(inputs, out: str, force: bool) -> dict:
+def _label_pair(job, out: str, force: bool) -> dict:
     from pipelines.pair import pipeline
 
     os.environ.setdefault("GLOG_minloglevel", "2")
-    return pipeline.main(pipeline.confs["default"], inputs, Path(out), progress=False, force=force).summary
+    return pipeline.main(job.conf, job.inputs, Path(out), progress=False, force=force).summary
 
 
 def pair(jobs: dict, out: Path, workers: int, progress: bool = True, force: bool = False) -> list[Outcome]:
-    """Label every pair (``jobs``: name → ``pipelines.pair.pipeline.Inputs``) into ``out/<name>`` (``force``: also
+    """Label every pair (``jobs``: name → ``pipelines.pair.pipeline.Job``) into ``out/<name>`` (``force``: also
     where that folder holds files 'annotate pair' did not write)."""
     outcomes, tasks = {}, []
-    for name, inputs in jobs.items():
-        done = finished(out / name, inputs.key())
+    for name, job in jobs.items():
+        done = finished(out / name, job.key())
         if done is not None:
             outcomes[name] = Outcome(name, "skipped", 0.0, done)
         else:
-            tasks.append(Task(name, _label_pair, {"inputs": inputs, "out": str(out / name), "force": force}))
+            tasks.append(Task(name, _label_pair, {"job": job, "out": str(out / name), "force": force}))
     try:
         done = run(tasks, workers, "label pairs", progress)
     except Interrupted as e:

@@ -18,8 +18,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from annotator.errors import CACHE_ERRORS, InputError, warn
-from annotator.io.atomic import atomic_dir, write_image, write_json
+from annotator.boxes import Box, scaled
+from annotator.errors import InputError
+from annotator.io.atomic import write_image, write_json
+from annotator.io.cache import Damaged, cached_dir
 from annotator.io.recording import open_recording
 from annotator.threads import thread_map
 
@@ -95,6 +97,28 @@ class FrameSet:
     def __len__(self) -> int:
         return len(self.source_indices)
 
+    @property
+    def scale(self) -> tuple[float, float]:
+        """(sx, sy): working pixels per source pixel."""
+        return self.size[0] / self.source_size[0], self.size[1] / self.source_size[1]
+
+    def to_working(self, box) -> Box:
+        """A box (or a point's (x, y, x, y)) from source to working pixels."""
+        return scaled(box, *self.scale)
+
+    def to_source(self, box) -> Box:
+        """A box (or a point's (x, y, x, y)) from working to source pixels."""
+        return scaled(box, self.source_size[0] / self.size[0], self.source_size[1] / self.size[1])
+
+    def working_frame(self, source_frame: int) -> int:
+        """The working frame nearest to a source frame number."""
+        return int(np.abs(np.asarray(self.source_indices) - source_frame).argmin())
+
+    def working_frame_of(self, source_frame: int) -> int | None:
+        """The working frame that is source ``source_frame`` itself (None where the working frames skip it)."""
+        w = self.working_frame(source_frame)
+        return w if self.source_indices[w] == source_frame else None
+
     def path(self, i: int) -> Path:
         return self.root / f"{i:06d}.png"
 
@@ -142,20 +166,19 @@ def main(conf: dict, recording: str | Path, out_dir: str | Path, name: str | Non
     name = cache_name(name or recording.resolve().stem)
     root = out_dir / "frames" / name
     key = _cache_key(recording, conf, fps)
-    if (root / "index.json").is_file():
-        try:
-            if json.loads((root / "index.json").read_text()).get("key") == key:
-                cached = FrameSet.load(root)
-                if cached.intact():
-                    return cached
-                warn(f"{root}: a cached frame is damaged; decoding again")
-        except CACHE_ERRORS:
-            warn(f"{root}: corrupt frame cache; decoding again")
-    indices = sample_indices(rec.num_frames, rec.fps, stride=conf.get("stride"), every_s=conf.get("every_s"),
-                             keyframes=conf.get("keyframes"), source=str(recording))
-    size = working_size(rec.size, conf.get("max_side"))
-    with atomic_dir(root, "ingest", force) as tmp:
+
+    def load(root: Path) -> FrameSet:
+        cached = FrameSet.load(root)
+        if not cached.intact():
+            raise Damaged("a cached frame is damaged")
+        return cached
+
+    def build(tmp: Path) -> None:
+        indices = sample_indices(rec.num_frames, rec.fps, stride=conf.get("stride"), every_s=conf.get("every_s"),
+                                 keyframes=conf.get("keyframes"), source=str(recording))
+        size = working_size(rec.size, conf.get("max_side"))
         bar = tqdm(total=len(indices), desc=f"decode {name}", unit="frame", disable=not progress, leave=False)
+
         def store(numbered: tuple[int, tuple[int, np.ndarray]]) -> int:
             i, (idx, frame) = numbered
             if size != rec.size:
@@ -171,4 +194,5 @@ def main(conf: dict, recording: str | Path, out_dir: str | Path, name: str | Non
         write_json(tmp / "index.json", {
             "key": key, "name": name, "source": str(recording), "source_indices": written,
             "size": list(size), "source_size": list(rec.size), "fps": rec.fps, "source_frames": rec.num_frames})
-    return FrameSet.load(root)
+
+    return cached_dir(root, key, load, build, "ingest", "frame", "decoding again", force=force)

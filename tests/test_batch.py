@@ -51,12 +51,15 @@ def test_names_must_be_unique_and_csv_paths_are_relative_to_the_manifest(tmp_pat
         read_manifest(_manifest(tmp_path, [{**ROW, "name": "a"}, {**ROW, "name": "a"}]))
     (tmp_path / "data").symlink_to(EXAMPLE)
     csv = tmp_path / "pairs.csv"
-    csv.write_text("name,ref,query,aux,intrinsics,stride,proposals\n"
-                   'office,data/reference.mp4,data/query.mp4,data/auxiliary.mp4,"277,277,159.5,119.5",3,false\n')
+    csv.write_text("name,ref,query,aux,intrinsics,stride,proposals,warp\n"
+                   'office,data/reference.mp4,data/query.mp4,data/auxiliary.mp4,"277,277,159.5,119.5",3,false,'
+                   'homography\n')
     (job,) = read_manifest(csv).values()
-    assert job.query == tmp_path / "data" / "query.mp4" and job.reference == tmp_path / "data" / "reference.mp4"
-    assert job.intrinsics == [277.0, 277.0, 159.5, 119.5] and job.query_sampling == {"stride": 3}
-    assert job.proposals is False
+    inputs = job.inputs
+    assert inputs.query == tmp_path / "data" / "query.mp4" and inputs.reference == tmp_path / "data" / "reference.mp4"
+    assert inputs.intrinsics == [277.0, 277.0, 159.5, 119.5] and inputs.query_sampling == {"stride": 3}
+    assert inputs.proposals is False
+    assert job.conf["union"]["warp"] == "homography"  # a row's option, in the stage conf it belongs to
 
 
 @pytest.fixture(scope="module")

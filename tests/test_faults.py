@@ -365,11 +365,11 @@ def test_default_caches_are_the_user_cache_not_the_working_folder():
 
 
 def test_reconstruction_summary_states_its_reason_once():
-    from annotator.warps import colmap
+    from annotator.reconstruction import reconstruct
 
     ok = {"ok": True, "reason": "70 keyframes registered", "registered": {"query": 66, "target": 1},
           "frames": {"query": 66, "target": 1}}
-    line = colmap.summary_line(ok)
+    line = reconstruct.summary_line(ok)
     assert line.count("registered") == 1 and "query 66/66" in line
-    failed = colmap.summary_line(dict(ok, ok=False, reason="no keyframe of target registered"))
+    failed = reconstruct.summary_line(dict(ok, ok=False, reason="no keyframe of target registered"))
     assert failed.startswith("reconstruction failed") and failed.count("registered") == 1

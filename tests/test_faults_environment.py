@@ -97,11 +97,11 @@ def test_a_reconstruction_that_cannot_fit_is_refused_before_colmap_starts(tiny_p
     """COLMAP aborts the whole process where it cannot write its database: the space is checked before."""
     from collections import namedtuple
 
-    from annotator.warps import colmap
+    from annotator.reconstruction import reconstruct
 
     real = shutil.disk_usage
     usage = namedtuple("usage", "total used free")
-    monkeypatch.setattr(colmap.shutil, "disk_usage", lambda p: usage(real(p).total, real(p).total, 1 << 20))
+    monkeypatch.setattr(reconstruct.shutil, "disk_usage", lambda p: usage(real(p).total, real(p).total, 1 << 20))
     out = tmp_path / "m"
     assert cli(["-q", "match", "--query", str(tiny_pair / "query.mp4"), "--target", str(tiny_pair / "auxiliary.mp4"),
                 "--reconstruct", "--json", "--out", str(out)]) == 1

@@ -251,11 +251,12 @@ def test_the_appearance_guard_tells_another_object():
     assert same < 0.2 and other > 0.65  # the default stop is 0.65
 
 
-def test_the_pipelines_reconstruction_conf_reaches_the_disappeared_objects_warps(tmp_path, monkeypatch):
-    """Every setting of a stage comes through the pipeline's conf: a colmap conf named there is the one the
-    union's 3-D warps read (not the module's default)."""
+def test_the_pipelines_union_conf_reaches_the_disappeared_objects_warps(tmp_path, monkeypatch):
+    """Every setting of a stage comes through the pipeline's conf: the 3-D warp settings of a union conf named
+    there are the ones the union's warps read (not the module's defaults)."""
     from annotator.eval.labels import write_oracle_prompts
     from annotator.synth import generate
+    from annotator.label import union
     from annotator.warps import auto, colmap
     from pipelines.pair import pipeline
 
@@ -265,8 +266,9 @@ def test_the_pipelines_reconstruction_conf_reaches_the_disappeared_objects_warps
     assert "disappeared" in {o["kind"] for o in json.loads((pair / "prompts.json").read_text())["objects"]}
     seen, real = [], auto.object_warps
     monkeypatch.setattr(auto, "object_warps", lambda conf, *a: (seen.append(conf), real(conf, *a))[1])
-    monkeypatch.setitem(colmap.confs, "probe", dict(colmap.confs["default"], hull_frames=5))
-    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=pair / "prompts.json", warp="homography",
-                                                proposals=False)
-    pipeline.main(dict(pipeline.confs["default"], colmap="probe"), inputs, tmp_path / "run", progress=False)
-    assert seen and all(c is colmap.confs["probe"] for c in seen)
+    probe = dict(colmap.confs["default"], hull_frames=5)
+    monkeypatch.setitem(union.confs, "probe", dict(union.confs["default"], colmap=probe, warp="homography"))
+    inputs = pipeline.Inputs.for_generated_pair(pair, prompts=pair / "prompts.json", proposals=False)
+    pipeline.main(dict(pipeline.confs["default"], union="probe"), inputs, tmp_path / "run", progress=False)
+    assert seen and all(c is probe for c in seen)
+    assert not (tmp_path / "run" / "work" / "colmap").exists()  # the union conf's warp: no reconstruction made

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from annotator.eval.segmenter import with_distractor
+from annotator.ingest import FrameSet
 from annotator.segment import data, prompt_region
 from annotator.segment.onnx_models import Embedding, OnnxSegmenter, Prediction
 from annotator.segment.predictor import Predictor
@@ -143,13 +144,12 @@ def test_raw_masks_are_a_different_run():
 
     example = Path(__file__).parent.parent / "examples" / "pair_0000"
     inputs = pipeline.Inputs(example / "query.mp4", example / "auxiliary.mp4", example / "reference.mp4")
-    raw = pipeline.Inputs(example / "query.mp4", example / "auxiliary.mp4", example / "reference.mp4",
-                          restrict_masks=False)
-    unrefined = pipeline.Inputs(example / "query.mp4", example / "auxiliary.mp4", example / "reference.mp4",
-                                refine_masks=False)
-    assert len({inputs.key(), raw.key(), unrefined.key()}) == 3
-    assert propagate.confs["default"]["restrict_masks"] is True  # part of every object's cache key (its conf)
-    assert propagate.confs["default"]["refine_masks"] is True
+    confs = [pipeline.make_conf("default"), pipeline.make_conf("default", restrict_masks=False),
+             pipeline.make_conf("default", refine_masks=False)]
+    assert len({inputs.key(conf) for conf in confs}) == 3
+    assert [(c["propagate"]["restrict_masks"], c["propagate"]["refine_masks"]) for c in confs] == \
+        [(True, True), (False, True), (True, False)]  # in the propagation conf: every object's cache key
+    assert propagate.confs["default"]["restrict_masks"] is True and propagate.confs["default"]["refine_masks"] is True
 
 
 def _object_scene() -> tuple[np.ndarray, np.ndarray]:
@@ -263,6 +263,7 @@ class _StillCamera:
     """Three identical frames of ``_object_scene`` and the same features in each (the camera does not move)."""
 
     name, size, source_size, source_indices = "query", (140, 100), (140, 100), [0, 1, 2]
+    scale, working_frame = FrameSet.scale, FrameSet.working_frame  # the real frame set's transforms
 
     def __init__(self):
         rng = np.random.default_rng(0)

@@ -16,20 +16,24 @@ from annotator.io.atomic import write_json
 from annotator.io.pairs import read_meta
 from annotator.label.prompts import Prompts, dump
 from annotator.ingest import FrameSet
-from annotator.label.propagate import _predict
 from annotator.label.propagate import confs as propagate_confs
 from annotator.label.prompts import FramePrompt
-from annotator.label.proposals import (Candidate, ChangeMaps, Proposal, ProposalSource, box_iou, candidates,
-                                        change_maps, click_parts, confs, deepest, evidence_bars, group,
-                                        keyframe_evidence, needed, regions, separate, unmarked)
+from annotator.boxes import box_iou
+from annotator.label.proposals import Candidate, Proposal, ProposalSource, Status, change_maps, confs
+from annotator.label.proposals.change_maps import ChangeMaps
+from annotator.label.proposals.evidence import evidence_bars, keyframe_evidence, unmarked
+from annotator.label.proposals.grouping import group, needed
+from annotator.label.proposals.parts import click_parts, separate
+from annotator.label.proposals.regions import candidates, deepest, regions
 from annotator.metrics import iou
 from annotator.segment.onnx_models import Embedding, OnnxSegmenter, Prediction
 from annotator.segment.predictor import Predictor
 from annotator.label.tracks import ObjectTrack
 from annotator.label.union import UNMARKED
 from annotator.geometry import PinholeCamera
-from annotator.warps.colmap import Model3D
-from annotator.warps.coverage import ViewCoverage
+from annotator.reconstruction.model import Model3D
+from annotator.reconstruction.coverage import ViewCoverage
+from annotator.reconstruction.coverage import confs as coverage_confs
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
 RUN = ["--query", str(EXAMPLE / "query.mp4"), "--aux", str(EXAMPLE / "auxiliary.mp4"), "--ref",
@@ -109,13 +113,13 @@ def test_objects_vscdnet_marks_on_fewer_than_half_their_keyframes_are_rejected_u
               _track(130, {0: slice(92, 100), 5: slice(92, 100), 10: slice(92, 100)}),  # the same, apart
               _track(131, {0: slice(40, 50), 10: slice(50, 58)})]  # right where seen, carried off: 1 of 2
     box = Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95)
-    proposed = {t.id: Proposal("appeared", "query", [0, 10, 20], box, 0.95, True, t.id, "confirmed") for t in tracks}
-    proposed[130].status = "confirmed, corrected by the prompts file"
+    proposed = {t.id: Proposal("appeared", "query", [0, 10, 20], box, 0.95, t.id) for t in tracks}
+    proposed[130].decide(Status.CORRECTED)
     source.proposals = list(proposed.values())
     kept = source._merged(tracks, proposed, {"query": frames}, maps)
     assert [t.id for t in kept] == [128, 130, 131]
-    assert not proposed[129].confirmed and proposed[129].status.startswith("rejected: mostly unchanged")
-    assert "1 of 3 keyframes" in proposed[129].status
+    assert not proposed[129].confirmed and proposed[129].status is Status.UNCHANGED
+    assert "1 of 3 keyframes" in proposed[129].note
     assert proposed[128].evidence == 1.0 and proposed[131].evidence == 0.5
     assert abs(proposed[129].record()["evidence"] - 1 / 3) < 1e-3
 
@@ -132,17 +136,17 @@ def test_a_keyframe_prompted_by_a_click_on_a_part_needs_less_of_the_whole_mask_m
     for columns, clicked in ((slice(44, 60), True), (slice(44, 60), False), (slice(47, 60), True)):
         sightings = [Candidate("appeared", "query", f, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95,
                                point=(50.0, 20.0) if clicked else None) for f in (0, 20)]
-        p = Proposal("appeared", "query", [0, 20], sightings[0], 0.95, True, 128, "confirmed", sightings)
+        p = Proposal("appeared", "query", [0, 20], sightings[0], 0.95, 128, sightings=sightings)
         source = ProposalSource(conf, {}, Prompts(), "bundled", {}, {}, tmp_path)
         source.proposals = [p]
         kept = source._merged([_track(128, {0: columns, 10: columns})], {128: p}, {"query": frames}, maps)
         verdicts[columns.start, clicked] = p.status, p.evidence, kept[0].unmarked if kept else None
-    assert verdicts[44, True] == ("confirmed", 1.0, set())  # kept, and no frame flagged
+    assert verdicts[44, True] == (Status.CONFIRMED, 1.0, set())  # kept, and no frame flagged
     for case in ((44, False), (47, True)):  # judged against min_evidence; below both bars
         status, evidence, _ = verdicts[case]
-        assert status.startswith("rejected: mostly unchanged") and evidence == 0.0
+        assert status is Status.UNCHANGED and evidence == 0.0
     p = Proposal("appeared", "query", [0], Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95,
-                                                     point=(1.0, 1.0)), 0.95, True, 128)
+                                                     point=(1.0, 1.0)), 0.95, 128)
     p.sightings = [p.best]
     assert evidence_bars(conf, p, frames, {0: 0.4, 5: 0.9}) == {0: conf["clicked_evidence"], 5: conf["min_evidence"]}
 
@@ -167,7 +171,8 @@ def _coverage(registered: int) -> ViewCoverage:
     xy = np.array([[15, 20], [16, 22], [18, 25], [20, 30], [35, 20], [36, 22], [38, 25], [40, 30]], np.float32)
     model = Model3D(True, "exact", camera, {"query": {w: np.eye(4) for w in (0, 5, 10)}}, points,
                     {("query", w): (np.arange(8), np.arange(8)) for w in (0, 5, 10)})
-    return ViewCoverage("reference", model, [0, 1, 2, 3], {k: np.eye(4) for k in range(registered)}), xy
+    return ViewCoverage(coverage_confs["default"], "reference", model, [0, 1, 2, 3],
+                        {k: np.eye(4) for k in range(registered)}), xy
 
 
 def test_an_appeared_object_no_reference_view_shows_is_rejected_unless_corrected(tmp_path):
@@ -184,19 +189,20 @@ def test_an_appeared_object_no_reference_view_shows_is_rejected_unless_corrected
                   _track(129, {w: slice(30, 45) for w in (0, 5, 10)}),  # points B: behind every reference camera
                   _track(130, {w: slice(34, 41) for w in (0, 5, 10)})]  # the same points, another object
         box = Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95)
-        proposed = {t.id: Proposal("appeared", "query", [0, 10, 20], box, 0.95, True, t.id, "confirmed")
+        proposed = {t.id: Proposal("appeared", "query", [0, 10, 20], box, 0.95, t.id)
                     for t in tracks}
-        proposed[130].status = "confirmed, corrected by the prompts file"
+        proposed[130].decide(Status.CORRECTED)
         source.proposals = list(proposed.values())
         kept = source._merged(tracks, proposed, {"query": frames}, maps)
         assert [t.id for t in kept] == kept_ids
         if keep:  # the person's word: kept, saying what the check would have done
             assert proposed[129].confirmed and proposed[129].in_reference is False
-            assert proposed[129].status.startswith("confirmed, kept by the prompts file (else rejected: not seen")
+            assert proposed[129].status is Status.KEPT
+            assert proposed[129].note.startswith("confirmed, kept by the prompts file (else rejected: not seen")
         elif registered == 3:
             assert proposed[128].in_reference is True and proposed[128].record()["in_reference"] is True
             assert not proposed[129].confirmed and proposed[129].in_reference is False
-            assert proposed[129].status.startswith("rejected: not seen in the reference")
+            assert proposed[129].status is Status.NOT_IN_REFERENCE
         else:  # half the reference's views unknown: "no view shows it" means nothing
             assert not coverage.usable and proposed[129].in_reference is None and proposed[129].confirmed
 
@@ -228,9 +234,9 @@ def test_the_review_shows_the_placed_reference_views_and_each_proposals_verdict(
     assert {f"/world/reference_views/{i:06d}" for i in range(3)} <= entities
     assert "/world/reference_views/000003" not in entities and "/world/cameras/query/000000" in entities
     box = Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95)
-    rows = [Proposal("appeared", "query", [0], box, 0.95, True, 128, "confirmed", in_reference=True),
-            Proposal("appeared", "query", [0], box, 0.95, False, 129, "rejected: not seen in the reference",
-                     in_reference=False), Proposal("disappeared", "auxiliary", [0], box, 0.95, True, 130, "confirmed")]
+    rows = [Proposal("appeared", "query", [0], box, 0.95, 128, in_reference=True),
+            Proposal("appeared", "query", [0], box, 0.95, 129, Status.NOT_IN_REFERENCE, in_reference=False),
+            Proposal("disappeared", "auxiliary", [0], box, 0.95, 130)]
     table = review._proposal_table({"method": "vscdnet", "model": "bundled", "candidates": [p.record() for p in rows]})
     lines = table.splitlines()
     assert "| in the reference |" in lines[2]
@@ -244,7 +250,7 @@ def test_the_review_shows_the_click_that_prompted_a_proposal_at_the_working_reso
     _, frames = _maps_and_frames()  # working frames at half the source size
     clicked = Candidate("appeared", "query", 10, (80.0, 20.0, 120.0, 60.0), 0.01, 0.95, point=(100.0, 30.0))
     boxed = Candidate("appeared", "query", 10, (10.0, 20.0, 50.0, 60.0), 0.01, 0.95)
-    record = {"candidates": [Proposal("appeared", "query", [10], c, 0.95, True, 128 + k).record()
+    record = {"candidates": [Proposal("appeared", "query", [10], c, 0.95, 128 + k).record()
                              for k, c in enumerate((clicked, boxed))]}
     (a, b), = review._candidate_boxes(record, frames).values()
     assert a["click"] == [50.0, 15.0] and a["box"] == [40.0, 10.0, 60.0, 30.0] and b["click"] is None
@@ -338,7 +344,8 @@ def test_an_appeared_region_that_holds_part_of_an_object_is_prompted_by_a_click_
         ys, xs = np.nonzero(pixels)
         box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
         seen = Candidate(kind, "query", 0, box, float(pixels.mean()), 0.94, pixels=pixels)
-        return Proposal(kind, "query", [0], seen, 0.94, confirmed, 128, sightings=[seen])
+        return Proposal(kind, "query", [0], seen, 0.94, 128, Status.CONFIRMED if confirmed else Status.UNCONFIRMED,
+                        sightings=[seen])
 
     part, whole, gone, alarm, unconfirmed = (proposal("appeared", top), proposal("appeared", red),
                                              proposal("disappeared", top), proposal("appeared", wall),
@@ -349,14 +356,15 @@ def test_an_appeared_region_that_holds_part_of_an_object_is_prompted_by_a_click_
     assert part.record()["click"] == [49.0, 46.0]
     predictor = Predictor(ColourRegions(), refine=False)
     predictor.set_image(np.ascontiguousarray(frames["query"].image(0)))
-    by_box, _ = _predict(predictor, FramePrompt(0, part.best.box))
-    by_click, _ = _predict(predictor, part.prompt().prompts[0])
+    by_box, _ = predictor.best_mask(part.best.box)
+    clicked = part.prompt().prompts[0]
+    by_click, _ = predictor.best_mask(clicked.box, clicked.points, clicked.labels)
     assert iou(by_box, red) < 0.5 < 0.9 < iou(by_click, red)  # the box prompts a part, the click the block
     # a region that boxes its whole object, a disappeared one (a near-same view) and an unconfirmed one keep
     # their boxes; so does a false alarm whose click runs far beyond its box
     assert whole.best.point is None and gone.best.point is None and unconfirmed.best.point is None
     assert whole.prompt().prompts == (FramePrompt(0, whole.best.box),) and whole.record()["click"] is None
-    on_wall, _ = _predict(predictor, FramePrompt(0, points=(deepest(wall),), labels=(1,)))
+    on_wall, _ = predictor.best_mask(points=(deepest(wall),), labels=(1,))
     assert on_wall.sum() > confs["vscdnet"]["part_grown"][1] * wall.sum() and alarm.best.point is None
 
 
@@ -407,13 +415,12 @@ def test_confirmation_asks_fewer_keyframes_of_a_recording_that_has_few():
 
 def test_change_maps_are_cached_on_the_recordings_and_the_model(tmp_path, monkeypatch):
     recordings = {r: EXAMPLE / f"{r}.mp4" for r in ("reference", "query", "auxiliary")}
-    cache = tmp_path / "change_maps.npz"
-    maps = change_maps(confs["vscdnet"], recordings, cache, progress=False)
+    maps = change_maps.main(confs["vscdnet"], recordings, tmp_path, progress=False)
     assert set(maps.frames) == {"appeared", "disappeared", "veto"}
     assert all(maps.probs[r].dtype == np.uint8 and len(maps.probs[r]) == len(maps.frames[r]) for r in maps.frames)
     # an auxiliary that is the reference itself gives no veto run (it would veto every appeared object)
     same = dict(recordings, auxiliary=recordings["reference"])
-    assert set(change_maps(confs["vscdnet"], same, tmp_path / "same.npz", progress=False).frames) == \
+    assert set(change_maps.main(confs["vscdnet"], same, tmp_path / "same", progress=False).frames) == \
         {"appeared", "disappeared"}
 
     import vscd_model.predict
@@ -422,10 +429,10 @@ def test_change_maps_are_cached_on_the_recordings_and_the_model(tmp_path, monkey
         raise AssertionError("VSCDNet ran again")
 
     monkeypatch.setattr(vscd_model.predict, "predict_pair", no_prediction)
-    again = change_maps(confs["vscdnet"], recordings, cache, progress=False)
+    again = change_maps.main(confs["vscdnet"], recordings, tmp_path, progress=False)
     assert again.frames == maps.frames and all((again.probs[r] == maps.probs[r]).all() for r in maps.frames)
     with pytest.raises(AssertionError, match="ran again"):  # other recordings: another key
-        change_maps(confs["vscdnet"], dict(recordings, query=recordings["auxiliary"]), cache, progress=False)
+        change_maps.main(confs["vscdnet"], dict(recordings, query=recordings["auxiliary"]), tmp_path, progress=False)
 
 
 def _labels(out: Path) -> dict:

@@ -11,6 +11,7 @@ from annotator.cli import main as cli
 from annotator.errors import InputError
 from annotator.io import real_photos
 from annotator.segment import real_data, train
+from annotator.segment.predictor import Predictor
 from real_layouts import make_real_train, texture
 
 
@@ -83,6 +84,8 @@ class GrowingSegmenter:
 
     def multimask_for(self, box=None):
         return False
+
+    best_mask = Predictor.best_mask  # the predictor's own choice of mask, over this predict
 
     def predict(self, point_coords=None, point_labels=None, box=None, multimask_output=False):
         x0, y0, x1, y1 = box

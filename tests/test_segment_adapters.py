@@ -209,9 +209,6 @@ def test_clicks_get_the_single_mask_of_a_project_trained_model_only(models, tmp_
     training optimises for every prompt — in propagation as in the evaluation."""
     import shutil
 
-    from annotator.label.propagate import _predict
-    from annotator.label.prompts import FramePrompt
-
     assert not load_segmenter(models["sam1"]).clicks_single_mask
     assert load_segmenter("bundled").clicks_single_mask
     ours = tmp_path / "ours"
@@ -220,8 +217,8 @@ def test_clicks_get_the_single_mask_of_a_project_trained_model_only(models, tmp_
     assert load_segmenter(ours).clicks_single_mask
     (ours / "model.json").write_text("{not json")
     assert not load_segmenter(ours).clicks_single_mask
-    click = FramePrompt(0, None, ((150.0, 50.0),), (1,))
-    assert _predict(_predictor(models["sam1"]), click)[1] == pytest.approx(0.9)  # the best of masks 1..3
+    click = {"points": ((150.0, 50.0),), "labels": (1,)}
+    assert _predictor(models["sam1"]).best_mask(**click)[1] == pytest.approx(0.9)  # the best of masks 1..3
     trained = _predictor(models["sam1"])
     trained.model.clicks_single_mask = True
-    assert _predict(trained, click)[1] == pytest.approx(tiny_onnx.IOU[0])
+    assert trained.best_mask(**click)[1] == pytest.approx(tiny_onnx.IOU[0])

@@ -9,8 +9,9 @@ import pytest
 from annotator.geometry import PinholeCamera, look_at, project
 from annotator.matching import chain
 from annotator.metrics import iou
+from annotator.reconstruction import reconstruct
+from annotator.reconstruction.model import Model3D
 from annotator.warps import auto, colmap
-from annotator.warps.colmap import Model3D
 from annotator.warps.homography import warp_mask
 
 CAM = PinholeCamera.from_fov(320, 240, 60)
@@ -108,7 +109,7 @@ def test_reconstruction_of_a_generated_pair_matches_ground_truth(tmp_path):
     meta = json.loads((pair / "meta.json").read_text())
     recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary", "reference")}
     m = chain.main(chain.confs["default"], recs, tmp_path, progress=False)
-    model = colmap.reconstruct(colmap.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
+    model = reconstruct.main(reconstruct.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
     assert model.ok, model.reason
     gt = json.loads((pair / "gt" / "cameras.json").read_text())
     for rec in recs:
@@ -123,7 +124,7 @@ def test_reconstruction_of_a_generated_pair_matches_ground_truth(tmp_path):
                 errors.append(np.degrees(np.arccos(np.clip((np.trace(est @ true.T) - 1) / 2, -1, 1))))
         assert len(errors) >= 0.9 * len(m.matches[target]) and np.median(errors) < 0.5
     reg = sorted(model.poses["query"])
-    again = colmap.reconstruct(colmap.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
+    again = reconstruct.main(reconstruct.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
     assert sorted(again.poses["query"]) == reg  # reused from the cache
 
 
@@ -135,9 +136,9 @@ def test_reconstruction_is_deterministic_and_keyed(tmp_path):
     pair = Path(__file__).parent.parent / "examples" / "pair_0000"
     recs = {r: pair / f"{r}.mp4" for r in ("query", "auxiliary")}
     m = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
-    conf = dict(colmap.confs["default"], keyframes=16)
-    first = colmap.reconstruct(conf, m, tmp_path / "first")
-    second = colmap.reconstruct(conf, m, tmp_path / "second")
+    conf = dict(reconstruct.confs["default"], keyframes=16)
+    first = reconstruct.main(conf, m, tmp_path / "first")
+    second = reconstruct.main(conf, m, tmp_path / "second")
     assert first.ok, first.reason
     assert {r: sorted(p) for r, p in first.poses.items()} == {r: sorted(p) for r, p in second.poses.items()}
     assert first.camera.to_dict() == second.camera.to_dict()
@@ -145,10 +146,10 @@ def test_reconstruction_is_deterministic_and_keyed(tmp_path):
         for i, T in poses.items():
             np.testing.assert_allclose(T, second.poses[rec][i], atol=1e-9)
     stamp = (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns
-    assert colmap.reconstruct(conf, m, tmp_path / "first").camera.to_dict() == first.camera.to_dict()
+    assert reconstruct.main(conf, m, tmp_path / "first").camera.to_dict() == first.camera.to_dict()
     assert (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns == stamp  # reused
     fixed = PinholeCamera(250.0, 250.0, 159.5, 119.5, *m.frames["query"].size)
-    rebuilt = colmap.reconstruct(conf, m, tmp_path / "first", fixed)
+    rebuilt = reconstruct.main(conf, m, tmp_path / "first", fixed)
     assert rebuilt.camera.fx == 250.0 and (tmp_path / "first" / "colmap" / "model.json").stat().st_mtime_ns != stamp
 
 
@@ -160,17 +161,21 @@ def test_reference_views_are_placed_in_the_query_and_auxiliary_model(tmp_path):
 
     from skimage.transform import SimilarityTransform
 
-    from annotator.warps import coverage
+    from annotator.reconstruction import coverage
 
     pair = Path(__file__).parent.parent / "examples" / "pair_0000"
     meta = json.loads((pair / "meta.json").read_text())
     recs = {r: pair / meta["recordings"][r]["path"] for r in ("query", "auxiliary")}
     m = chain.main(chain.confs["default"], recs, tmp_path, targets=("auxiliary",), progress=False)
-    model = colmap.reconstruct(colmap.confs["default"], m, tmp_path,
-                               PinholeCamera.from_dict(meta["camera"]))
+    model = reconstruct.main(reconstruct.confs["default"], m, tmp_path, PinholeCamera.from_dict(meta["camera"]))
     assert model.ok, model.reason
     conf = dict(coverage.confs["default"], keyframes=12)
-    views = coverage.main(conf, chain.confs["default"], model, m, "reference", pair / "reference.mp4", tmp_path)
+
+    def describe():
+        return chain.describe(chain.confs["default"], "reference-keyframes", pair / "reference.mp4", tmp_path,
+                              {"keyframes": conf["keyframes"]})
+
+    views = coverage.main(conf, model, m, "reference", describe, tmp_path)
     # measured: 9 of 12 placed on one machine, 8 on another machine and install; the others
     # face away from the query's views. Whether a share is usable is ViewCoverage's rule, tested on its own.
     assert len(views.keyframes) == 12 and len(views.poses) >= 6
@@ -214,7 +219,7 @@ def test_reference_views_are_placed_in_the_query_and_auxiliary_model(tmp_path):
     assert np.median(rotation_errors) < 1.5 and max(rotation_errors) < 3.0 and np.median(position_errors) < 0.1
     cache = tmp_path / "coverage" / "reference.npz"
     stamp = cache.stat().st_mtime_ns
-    again = coverage.main(conf, chain.confs["default"], model, m, "reference", pair / "reference.mp4", tmp_path)
+    again = coverage.main(conf, model, m, "reference", describe, tmp_path)
     assert cache.stat().st_mtime_ns == stamp and sorted(again.poses) == sorted(views.poses)
     for f in views.poses:
         np.testing.assert_allclose(again.poses[f], views.poses[f])

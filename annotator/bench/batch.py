@@ -18,8 +18,8 @@ def main(pairs: int, frames: list[int], workers: list[int], seed: int, work: Pat
     generated = generate.main(conf, Path(work) / "pairs", pairs=pairs, seed=seed, progress=progress)
     for pair in generated:
         write_oracle_prompts(pair)
-    jobs = {p.name: pipeline.Inputs.for_generated_pair(p, prompts=p / "prompts.json", warp="homography")
-            for p in generated}
+    jobs = {p.name: pipeline.Job(pipeline.Inputs.for_generated_pair(p, prompts=p / "prompts.json"),
+                                 pipeline.make_conf("default", "homography")) for p in generated}
     rows = []
     for n in workers:
         t0 = time.perf_counter()

@@ -11,7 +11,7 @@ from annotator.geometry import PinholeCamera
 from annotator.io.pairs import read_meta
 from annotator.matching import chain, features, matches, retrieval
 from annotator.synth import generate
-from annotator.warps import colmap
+from annotator.reconstruction import reconstruct
 from annotator.warps import homography as hg
 
 
@@ -44,7 +44,7 @@ def main(lengths: list[int], size: list[int], seed: int, work: Path, progress: b
                            verified.matches[:, ::-1], frame_sets["query"].size)
         seconds["homography warps"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        model = colmap.reconstruct(colmap.confs["default"], colmap.Inputs(frame_sets, feats, index), out,
+        model = reconstruct.main(reconstruct.confs["default"], reconstruct.Inputs(frame_sets, feats, index), out,
                                    PinholeCamera.from_dict(meta["camera"]))
         seconds["colmap"] = time.perf_counter() - t0
         rows.append({"frames_per_recording": n, "size": list(size),

@@ -21,9 +21,9 @@ def _run(args: dict) -> dict:
 
     pair = Path(args["pair"])
     inputs = pipeline.Inputs.for_generated_pair(pair, prompts=None if args["proposals"] else pair / "prompts.json",
-                                                warp=args["warp"], proposals=args["proposals"])  # auto: no prompts
+                                                proposals=args["proposals"])  # auto: no prompts
     t0 = time.perf_counter()
-    result = pipeline.main(pipeline.confs["default"], inputs, Path(args["out"]), progress=False)
+    result = pipeline.main(pipeline.make_conf("default", args["warp"]), inputs, Path(args["out"]), progress=False)
     return {"seconds": result.summary["seconds"], "total_s": round(time.perf_counter() - t0, 2),
             "frames": result.summary["frames"], "objects": result.summary["objects"],
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}

@@ -9,23 +9,28 @@ complete, discard what was half-written, and exit 130 / 143.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import os
 import signal
 import sys
+from pathlib import Path
 
 from annotator.errors import InputError, Terminated
 from annotator.io import atomic
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from annotator.cli import batch, data, label, matching, model, segmenter  # light: the stages load in the commands
+    from annotator.cli import batch, data, label, matching, model, results, segmenter  # light: stages load in commands
 
     parser = argparse.ArgumentParser(prog="annotate", description=(
         "Label video scene change detection data: generate synthetic pairs with exact ground truth, "
         "ingest recordings, segment objects, train and measure the project's models."))
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     parser.add_argument("-v", "--verbose", action="store_true", help="also show COLMAP's own log lines")
+    parser.add_argument("--record", type=Path, metavar="FILE",
+                        help="also keep the command line and the JSON line it prints last in FILE (.json): a "
+                             "record for 'annotate results'")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     groups = {name: sub.add_parser(name, help=text).add_subparsers(dest=name, required=True, metavar="WHAT")
               for name, text in (("train", "train the project's own models"),
@@ -37,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     matching.add_commands(sub, groups["eval"], groups["bench"])
     segmenter.add_commands(groups["train"], groups["eval"])
     batch.add_commands(sub, groups["bench"])
+    results.add_commands(sub)
     return parser
 
 
@@ -60,10 +66,20 @@ def main(argv: list[str] | None = None) -> int:
     if not args.verbose:
         os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's log lines, before pycolmap is imported
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: atomic.terminate())
+    captured = None
     try:
-        status = args.func(args)  # a handler returns 1 where some of its work failed (a batch)
+        if args.record is not None:
+            from annotator.cli import results
+
+            results.check_record(args.record)  # before any work
+            captured = results.Capture(sys.stdout)
+        with contextlib.redirect_stdout(captured) if captured else contextlib.nullcontext():
+            status = args.func(args)  # a handler returns 1 where some of its work failed (a batch)
         if atomic.terminated():  # the Terminated raised was swallowed (see atomic.terminate)
             raise Terminated()
+        if captured is not None and not status:
+            results.write_record(args.record, results.without_record(sys.argv[1:] if argv is None else argv),
+                                 captured)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -83,11 +83,12 @@ def read_manifest(manifest: Path) -> dict:
             proposals = proposals.lower() == "true"
         if not isinstance(proposals, bool):
             raise InputError(f"{where}: proposals: expected true or false, got {proposals!r}")
-        jobs[name] = pipeline.Inputs(paths["query"], paths["aux"], paths["ref"], paths["prompts"],
-                                     segmenter if segmenter == "bundled" else str(manifest.parent / segmenter),
-                                     warp, intrinsics, sampling, proposals=proposals)
+        inputs = pipeline.Inputs(paths["query"], paths["aux"], paths["ref"], paths["prompts"],
+                                 segmenter if segmenter == "bundled" else str(manifest.parent / segmenter),
+                                 intrinsics, sampling, proposals=proposals)
+        jobs[name] = pipeline.Job(inputs, pipeline.make_conf("default", warp))
         try:
-            pipeline.check_auxiliary(jobs[name])
+            pipeline.check_auxiliary(inputs)
         except InputError as e:
             raise InputError(f"{where}: {e}") from None
     return jobs
@@ -103,7 +104,8 @@ def cmd_batch_pair(args) -> int:
     from annotator.io.atomic import claim_entries, recording_interruption, write_json
 
     jobs = read_manifest(args.manifest)
-    inputs = [p for job in jobs.values() for p in (job.query, job.auxiliary, job.reference, job.prompts)]
+    inputs = [p for job in jobs.values()
+              for p in (job.inputs.query, job.inputs.auxiliary, job.inputs.reference, job.inputs.prompts)]
     opt.check_output(args.out, [args.manifest, *inputs])
     claim_entries(args.out, "batch pair", ["batch.json", *jobs], args.force)
     batch.start_ray(args.address)

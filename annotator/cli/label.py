@@ -20,10 +20,11 @@ def cmd_pair(args) -> None:
 
         load_segmenter(args.segmenter)
     sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
-    inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.warp, args.intrinsics,
-                             sampling, proposals=not args.no_proposals, restrict_masks=not args.unrestricted_masks,
-                             refine_masks=not args.unrefined_masks)
-    result = pipeline.main(pipeline.confs["default"], inputs, args.out, progress=not args.quiet, force=args.force,
+    inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.intrinsics, sampling,
+                             proposals=not args.no_proposals)
+    conf = pipeline.make_conf("default", args.warp, restrict_masks=not args.unrestricted_masks,
+                              refine_masks=not args.unrefined_masks)
+    result = pipeline.main(conf, inputs, args.out, progress=not args.quiet, force=args.force,
                            verbose=args.verbose)
     print(pipeline.table(result.summary))
     print(json.dumps(result.summary))

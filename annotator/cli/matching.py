@@ -12,7 +12,7 @@ def cmd_match(args) -> None:
     from annotator.geometry import PinholeCamera
     from annotator.io.atomic import claim_entries
     from annotator.matching import chain
-    from annotator.warps import colmap
+    from annotator.reconstruction import reconstruct
 
     opt.check_output(args.out, [args.query, args.target])
     claim_entries(args.out, "match", ["frames", "features", "retrieval", "matches", "colmap"], args.force)
@@ -27,10 +27,10 @@ def cmd_match(args) -> None:
     if args.reconstruct:
         fq = m.frames["query"]
         intr = PinholeCamera(*args.intrinsics, *fq.source_size).scaled(*fq.size) if args.intrinsics else None
-        model = colmap.reconstruct(colmap.confs["default"], m, args.out, intr, verbose=args.verbose)
-        result["reconstruction"] = colmap.summary(model, m.frames)
+        model = reconstruct.main(reconstruct.confs["default"], m, args.out, intr, verbose=args.verbose)
+        result["reconstruction"] = reconstruct.summary(model, m.frames)
         if not args.json:
-            print(colmap.summary_line(result["reconstruction"]))
+            print(reconstruct.summary_line(result["reconstruction"]))
     print(json.dumps(result))
 
 

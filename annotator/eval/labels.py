@@ -130,15 +130,16 @@ def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "
         oracle = oracle_prompts(pair, meta)  # reads every instance map of two recordings: once a pair
         prompts = oracle if mode == "oracle" else Prompts()
         write_json(prompts_path, dump(prompts))
-        inputs = pipeline.Inputs.for_generated_pair(pair, prompts=prompts_path, segmenter=segmenter, warp=warp,
+        inputs = pipeline.Inputs.for_generated_pair(pair, prompts=prompts_path, segmenter=segmenter,
                                                     proposals=mode != "oracle")
-        result = pipeline.main(pipeline.confs["default"], inputs, out, progress=False)
+        conf = pipeline.make_conf("default", warp)
+        result = pipeline.main(conf, inputs, out, progress=False)
         row = score_pair(pair, out / "labels", result.tracks)
         row["prompts"] = len(prompts.objects)
         if mode == "auto+fix":
             fixes = _fixes(oracle, row)
             write_json(prompts_path, dump(fixes))
-            result = pipeline.main(pipeline.confs["default"], inputs, out, progress=False)
+            result = pipeline.main(conf, inputs, out, progress=False)
             before = {k: row[k] for k in ("f1", "object_recall", "object_precision")}
             row = score_pair(pair, out / "labels", result.tracks)
             row.update(prompts=len(fixes.objects) + len(fixes.remove), boxes_added=len(fixes.objects),

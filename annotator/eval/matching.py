@@ -20,6 +20,7 @@ from annotator.synth import groundtruth
 from annotator.synth.groundtruth import instance_map
 from annotator.metrics import iou
 from annotator.io.pairs import read_meta
+from annotator.reconstruction import reconstruct
 from annotator.warps import auto, colmap
 
 MODES = ("homography-global", "homography-local", "colmap-plane", "colmap-hull", "auto")
@@ -40,7 +41,7 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
     warpable = {"auxiliary": [o["id"] for o in meta["objects"] if o["change"]],
                 "reference": [o["id"] for o in meta["objects"] if o["change"] == "disappeared"]}
     size = matched.frames["query"].size
-    model = colmap.reconstruct(colmap.confs["default"], matched, work, PinholeCamera.from_dict(meta["camera"]))
+    model = reconstruct.main(reconstruct.confs["default"], matched, work, PinholeCamera.from_dict(meta["camera"]))
     out = {"match": {}, "warp": {}, "colmap": {"ok": model.ok, "reason": model.reason,
                                              "registered": {r: len(model.poses.get(r, {})) for r in recs}}}
     inst = {r: [instance_map(pair, r, j) for j in range(len(matched.frames[r]))] for r in ("auxiliary", "reference")}

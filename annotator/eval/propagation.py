@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from annotator import ingest
+from annotator.boxes import box_of
 from annotator.errors import InputError
 from annotator.io import real_photos
 from annotator.io.atomic import write_image
@@ -55,7 +56,7 @@ def evaluate_video(conf: dict, predictor: Predictor, root: Path, video: str, wor
     t = time.perf_counter()
     feats = features.main(chain.confs["default"]["features"], frames, work, progress=False)
     feature_seconds = time.perf_counter() - t  # shared with the matching in ``annotate pair`` (0 when cached)
-    obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(frames.source_indices[0], propagate.box_of(gts[0])),),
+    obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(frames.source_indices[0], box_of(gts[0])),),
                        label=video)
     t = time.perf_counter()
     (track,) = propagate.propagate(conf, predictor, frames, feats, [obj], progress)

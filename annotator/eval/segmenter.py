@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.boxes import corners
 from annotator.errors import InputError
 from annotator.io import real_photos
 from annotator.io.atomic import write_image
@@ -49,9 +50,9 @@ def with_distractor(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``rgb`` with a copy of the masked object's pixels moved to the frame corner farthest from it
     (clipped to the frame); the object's own pixels are untouched, so its mask stays the truth."""
     h, w = mask.shape
-    x0, y0, x1, y1 = data.bbox(mask).astype(int)
-    corners = [(0, 0), (w - 1 - (x1 - x0), 0), (0, h - 1 - (y1 - y0)), (w - 1 - (x1 - x0), h - 1 - (y1 - y0))]
-    dx, dy = max(((cx - x0, cy - y0) for cx, cy in corners), key=lambda d: d[0] ** 2 + d[1] ** 2)
+    x0, y0, x1, y1 = corners(mask).astype(int)
+    frame_corners = [(0, 0), (w - 1 - (x1 - x0), 0), (0, h - 1 - (y1 - y0)), (w - 1 - (x1 - x0), h - 1 - (y1 - y0))]
+    dx, dy = max(((cx - x0, cy - y0) for cx, cy in frame_corners), key=lambda d: d[0] ** 2 + d[1] ** 2)
     ys, xs = np.nonzero(mask)
     ty, tx = ys + dy, xs + dx
     ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
@@ -76,7 +77,7 @@ def evaluate_object(predictor: Predictor, gt: np.ndarray, image: np.ndarray | No
         seconds.append(time.perf_counter() - t)
         return res, masks
 
-    box = data.bbox(gt)
+    box = corners(gt)
     raw, (cut,) = predict(box=box, multimask_output=False)
     out = {"box": iou(cut, gt), "box_raw": iou(raw.masks[0], gt),
            "outside_box": prompt_region.outside_box_share(raw.masks[0], box)}
@@ -218,7 +219,7 @@ def evaluate_photos(model: str, root: Path, overlays: Path | None = None, refine
             frame = real_data.coco_frame(coco, path)
             for k in data.segmentable_ids(frame.instance, MIN_PHOTO_OBJECT):
                 gt = frame.instance == k
-                yield BoxSample(f"coco/{path.stem}/{k}", frame.rgb, gt, data.bbox(gt) + np.float32([0, 0, 1, 1]))
+                yield BoxSample(f"coco/{path.stem}/{k}", frame.rgb, gt, corners(gt) + np.float32([0, 0, 1, 1]))
 
     def first_frames():
         davis = root / "davis2016"
@@ -227,7 +228,7 @@ def evaluate_photos(model: str, root: Path, overlays: Path | None = None, refine
             gt = real_photos.read_mask(masks[0])
             held = "*" if video in real_photos.DAVIS_HELD_OUT else ""
             rgb = cv2.imread(str(frames[0]))[..., ::-1].copy()
-            yield BoxSample(f"davis/{video}{held}", rgb, gt, data.bbox(gt) + np.float32([0, 0, 1, 1]))
+            yield BoxSample(f"davis/{video}{held}", rgb, gt, corners(gt) + np.float32([0, 0, 1, 1]))
 
     out = {}
     for name, samples in (("coco_held_out", photo_samples()), ("davis_first_frames", first_frames())):

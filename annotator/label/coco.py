@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from annotator.boxes import box_of
 from annotator.io.atomic import write_json
 from annotator.io.labels import frame_name
 
@@ -40,11 +41,10 @@ def write(path: Path, frames: list[tuple[int, np.ndarray]], kinds: dict[int, str
             code = encode(mask)
             if not np.array_equal(decode(code), mask):
                 raise RuntimeError(f"COCO-RLE round trip failed for frame {frame}, object {oid}")
-            ys, xs = np.nonzero(mask)
+            x0, y0, x1, y1 = box_of(mask)
             annotations.append({"id": len(annotations) + 1, "image_id": int(frame), "object_id": oid,
                                 "category_id": CATEGORY[kinds[oid]], "segmentation": code, "area": int(mask.sum()),
-                                "bbox": [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
-                                         int(ys.max() - ys.min() + 1)], "iscrowd": 0})
+                                "bbox": [int(x0), int(y0), int(x1 - x0), int(y1 - y0)], "iscrowd": 0})
     coco = {"info": {"description": "VSCD change labels (annotate pair)"}, "images": images,
             "annotations": annotations, "categories": CATEGORIES}
     write_json(path, coco)

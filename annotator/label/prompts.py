@@ -30,6 +30,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from annotator.boxes import scaled
 from annotator.errors import InputError
 
 KINDS = {"appeared": "query", "disappeared": "auxiliary"}  # kind -> recording it is prompted in
@@ -42,6 +43,11 @@ class FramePrompt:
     box: tuple[float, float, float, float] | None = None  # x0, y0, x1, y1 in source pixels
     points: tuple[tuple[float, float], ...] = ()
     labels: tuple[int, ...] = ()  # 1 = on the object, 0 = not
+
+    def scaled(self, sx: float, sy: float) -> "FramePrompt":
+        """The prompt with its box and clicks scaled (e.g. to a recording's working pixels: ``FrameSet.scale``)."""
+        box = None if self.box is None else scaled(self.box, sx, sy)
+        return FramePrompt(self.frame, box, tuple((x * sx, y * sy) for x, y in self.points), self.labels)
 
 
 @dataclass(frozen=True)

@@ -27,12 +27,15 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.boxes import box_of
 from annotator.ingest import FrameSet
+from annotator.io.cache import files_key
 from annotator.label.prompts import FramePrompt, ObjectPrompt, Prompts
 from annotator.label.tracks import MaskSource, ObjectTrack
 from annotator.matching import match
 from annotator.matching.features import FeatureSet
 from annotator.segment import prompt_region
+from annotator.segment.onnx_models import Prompt
 from annotator.segment.predictor import Predictor
 from annotator.segment.prompt_region import grow
 from annotator.threads import background
@@ -40,7 +43,7 @@ from annotator.threads import background
 confs = {"default": {"min_iou": 0.3, "min_matches": 8, "ransac_px": 3.0, "box_margin": 0.1, "min_visible": 0.5,
                      "max_area_change": 4.0, "min_box_px": 4, "max_appearance_change": 0.65,
                      "match": match.confs["mnn-ratio"], "kept_embeddings": 64, "restrict_masks": True,
-                     "refine_masks": True, "max_growth": 2.0, "max_box_fill": 0.97,
+                     "refine_masks": True, "max_growth": 2.0, "max_box_fill": 0.97, "box_fill_margin": 0.02,
                      "max_anchor_appearance_change": 0.8, "max_lost_frames": 30, "pick_up_every": 2,
                      "mask_motion": True, "mask_margin": 3}}
 # kept_embeddings: frames the forward sweep embeds and the backward sweep will need again are kept (4 MB each)
@@ -49,8 +52,8 @@ confs = {"default": {"min_iou": 0.3, "min_matches": 8, "ransac_px": 3.0, "box_ma
 # restrict_masks: cut each mask to what its prompt allows (annotator.segment.prompt_region); False keeps the raw masks
 # refine_masks: move each (restricted) mask's boundary to the image's edges (annotator.segment.refine)
 # max_growth: a mask's area over its anchor's (the prompted frame's mask) times the features' area change since
-# max_box_fill: a mask covering this share of its bounding box (more than its anchor did) is suspect: the box, not
-# the object
+# max_box_fill: a mask covering this share of its bounding box (and box_fill_margin more than its anchor did) is
+# suspect: the box, not the object
 # max_anchor_appearance_change: as max_appearance_change, against the anchor's mask (a slow drift onto another thing)
 # mask_motion: a track moves with the features on its own mask (grown by mask_margin px), not all inside its box
 # max_lost_frames, pick_up_every: a track that stopped is looked for again (every so many frames, so long) where
@@ -80,13 +83,6 @@ class Lost:
     box: tuple
     last: int
     frames: int = 0  # frames looked through since
-
-
-def box_of(mask: np.ndarray) -> tuple[float, float, float, float] | None:
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return None
-    return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
 
 
 def box_fill(mask: np.ndarray) -> float:
@@ -160,35 +156,9 @@ def appearance(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return cv2.normalize(hist, hist, 1, 0, cv2.NORM_L1)
 
 
-def _scaled(p: FramePrompt, sx: float, sy: float) -> FramePrompt:
-    box = None if p.box is None else (p.box[0] * sx, p.box[1] * sy, p.box[2] * sx, p.box[3] * sy)
-    return FramePrompt(p.frame, box, tuple((x * sx, y * sy) for x, y in p.points), p.labels)
-
-
-def _prompt_arrays(prompt: FramePrompt) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-    box = None if prompt.box is None else np.array(prompt.box, np.float32)
-    points = np.array(prompt.points, np.float32).reshape(-1, 2) if prompt.points else None
-    labels = np.array(prompt.labels, np.float32) if prompt.points else None
-    return box, points, labels
-
-
-def _predict(predictor: Predictor, prompt: FramePrompt) -> tuple[np.ndarray, float]:
-    box, points, labels = _prompt_arrays(prompt)
-    pred = predictor.predict(point_coords=points, point_labels=labels, box=box,
-                             multimask_output=predictor.multimask_for(box))
-    k = pred.best
-    return pred.masks[k], float(pred.scores[k])
-
-
 def _refined(image: np.ndarray, mask: np.ndarray, prompt: FramePrompt) -> np.ndarray:
-    box, points, labels = _prompt_arrays(prompt)
-    return prompt_region.refined(mask, image, box, points, labels)
-
-
-def working_frame(frames: FrameSet, source_frame: int) -> int:
-    """The working frame nearest to a source frame number."""
-    idx = np.asarray(frames.source_indices)
-    return int(np.abs(idx - source_frame).argmin())
+    p = Prompt.of(prompt.box, prompt.points, prompt.labels)
+    return prompt_region.refined(mask, image, p.box, p.points, p.labels)
 
 
 def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: FeatureSet,
@@ -197,8 +167,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
     the track is carried by the box of the segmenter's own mask, and with ``refine_masks`` the mask it keeps
     is refined (``prompt_region.refined``) — a track carried by refined boxes shrinks, each refined box a
     little tighter than the object's last."""
-    sx, sy = frames.size[0] / frames.source_size[0], frames.size[1] / frames.source_size[1]
-    prompts = {o.id: {working_frame(frames, p.frame): _scaled(p, sx, sy) for p in o.prompts} for o in objects}
+    prompts = {o.id: {frames.working_frame(p.frame): p.scaled(*frames.scale) for p in o.prompts} for o in objects}
     tracks = {o.id: ObjectTrack(o.id, o.kind, o.recording, source="prompt", prompt_frames=sorted(prompts[o.id]),
                                 label=o.label) for o in objects}
     motion = Motion(conf, features)
@@ -269,7 +238,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         fill = box_fill(mask)
         if growth > conf["max_growth"]:
             return f"it grew into its surroundings ({growth:.1f}x the prompted area)", True
-        if fill > max(conf["max_box_fill"], anchor.fill + 0.02):
+        if fill > max(conf["max_box_fill"], anchor.fill + conf["box_fill_margin"]):
             return f"the mask fills its box ({100 * fill:.0f} %: the box, not the object)", True
         return "", False
 
@@ -290,13 +259,13 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         anchor.carry(M)
         embed(f)
         prompt = FramePrompt(f, visible)
-        mask, score = _predict(predictor, prompt)
+        mask, score = predictor.best_mask(prompt.box, prompt.points, prompt.labels)
         why, runaway = checked(track, f, prev, visible, mask, score)
         if runaway:  # the anchor's box, carried, instead
             carried, _ = _visible(anchor.box, frames.size, conf)
             if carried is not None:
                 retry = FramePrompt(f, carried)
-                retry_mask, retry_score = _predict(predictor, retry)
+                retry_mask, retry_score = predictor.best_mask(retry.box, retry.points, retry.labels)
                 if not checked(track, f, prev, carried, retry_mask, retry_score)[0]:
                     prompt, mask, score, why = retry, retry_mask, retry_score, ""
         if why:
@@ -324,7 +293,7 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             return None
         embed(f)
         prompt = FramePrompt(f, box)
-        mask, score = _predict(predictor, prompt)
+        mask, score = predictor.best_mask(prompt.box, prompt.points, prompt.labels)
         if checked(track, f, where.last, box, mask, score)[0]:
             return None
         if cv2.compareHist(anchor.histogram, appearance(image(f), mask), cv2.HISTCMP_BHATTACHARYYA) \
@@ -353,8 +322,9 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
         for oid, track in tracks.items():
             if f in prompts[oid]:
                 embed(f)
-                mask, track.scores[f] = _predict(predictor, prompts[oid][f])
-                finish(track, f, mask, prompts[oid][f])
+                given = prompts[oid][f]
+                mask, track.scores[f] = predictor.best_mask(given.box, given.points, given.labels)
+                finish(track, f, mask, given)
                 state[oid] = box_of(mask)
                 lost.pop(oid, None)
                 if state[oid] is None:
@@ -396,12 +366,11 @@ class PromptSource(MaskSource):
         self.features, self.cache, self.progress = features, Path(cache), progress
         self.recomputed: list[int] = []
 
-    def _segmenter_key(self) -> str:
+    def _segmenter_key(self) -> list:
         from annotator.segment.onnx_models import BUNDLED_DIR
 
         root = BUNDLED_DIR if self.segmenter == "bundled" else Path(self.segmenter)
-        files = sorted(root.glob("*.onnx")) if root.is_dir() else [root]
-        return json.dumps([[str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns] for f in files if f.exists()])
+        return files_key(root.glob("*.onnx") if root.is_dir() else [root])
 
     def tracks(self, frames: dict[str, FrameSet]) -> list[ObjectTrack]:
         objects = [o for o in self.prompts.objects if o.id not in self.prompts.remove]

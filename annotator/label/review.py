@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from annotator.boxes import box_of
 from annotator.errors import InputError
 from annotator.io import USER_CACHE
 from annotator.io.atomic import atomic_file
@@ -52,11 +53,8 @@ def _context(tracks) -> list:
 def _boxes(ids: np.ndarray):
     import rerun as rr
 
-    boxes, classes = [], []
-    for oid in (int(v) for v in np.unique(ids) if v):
-        ys, xs = np.nonzero(ids == oid)
-        boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
-        classes.append(oid)
+    classes = [int(v) for v in np.unique(ids) if v]
+    boxes = [box_of(ids == oid) for oid in classes]
     return rr.Boxes2D(array=np.array(boxes, np.float32).reshape(-1, 4), array_format=rr.Box2DFormat.XYXY,
                       class_ids=classes, labels=[str(c) for c in classes])
 
@@ -89,13 +87,11 @@ def _proposal_table(record: dict) -> str:
 
 def _candidate_boxes(record: dict | None, query) -> dict[int, list[dict]]:
     """Query-keyframe candidates by source frame, boxes (and clicks) scaled to the working frames."""
-    sx, sy = query.size[0] / query.source_size[0], query.size[1] / query.source_size[1]
     out: dict[int, list[dict]] = {}
     for c in (record or {}).get("candidates", []):
         if c["recording"] == "query":
-            x0, y0, x1, y1 = c["box"]
-            click = None if c.get("click") is None else [c["click"][0] * sx, c["click"][1] * sy]
-            out.setdefault(c["frame"], []).append(dict(c, box=[x0 * sx, y0 * sy, x1 * sx, y1 * sy], click=click))
+            click = None if c.get("click") is None else list(query.to_working((*c["click"], *c["click"]))[:2])
+            out.setdefault(c["frame"], []).append(dict(c, box=list(query.to_working(c["box"])), click=click))
     return out
 
 

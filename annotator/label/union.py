@@ -31,6 +31,7 @@ from annotator.label import coco
 from annotator.label.tracks import ObjectTrack
 from annotator.metrics import iou
 from annotator.threads import thread_map
+from annotator.reconstruction.model import Model3D
 from annotator.warps import WARPS, auto, colmap
 from annotator.warps.auto import ObjectWarp
 
@@ -39,7 +40,8 @@ confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou"
 # weak_matches: a query frame whose match is flagged (too few verified inliers for the whole frame) still
 # gets the object's warps, each with its own reliability checks, and the flag "weak match"; switch_gain (set
 # before measuring): how much better another mode's warps must agree to replace auto's disagreeing ones; colmap: the
-# reconstruction's settings the 3-D warps read (the pipeline passes the conf it reconstructed with)
+# 3-D warps' settings (warps.colmap); warp: auto | homography | colmap (the pipeline makes a reconstruction unless
+# homography)
 COLMAP_MODES = ("colmap-hull", "colmap-plane")
 PER_SOURCE_MODES = ("homography-local", "homography-global", "colmap-plane")  # the hull is one for all sources
 UNMARKED = "not marked by VSCDNet"
@@ -51,7 +53,7 @@ class Inputs:
     the reconstruction (or None), the object tracks, and the query frames marked no-change."""
 
     matched: object
-    model: colmap.Model3D | None
+    model: Model3D | None
     tracks: list[ObjectTrack]
     no_change_frames: set[int] = field(default_factory=set)  # source query frame numbers
     source: str = ""

@@ -13,9 +13,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from annotator.errors import CACHE_ERRORS, warn
 from annotator.ingest import FrameSet
-from annotator.io.atomic import atomic_dir, write_json
+from annotator.io.cache import cached_dir
 from annotator.threads import thread_map
 
 confs = {
@@ -59,28 +58,25 @@ class FeatureSet:
 
     @classmethod
     def load(cls, root: Path) -> "FeatureSet":
-        return cls(root, json.loads((root / "index.json").read_text()), np.load(root / "keypoints.npy", mmap_mode="r"),
+        return cls(root, json.loads((root / "index.json").read_text())["key"],
+                   np.load(root / "keypoints.npy", mmap_mode="r"),
                    np.load(root / "descriptors.npy", mmap_mode="r"), np.load(root / "offsets.npy"))
 
 
 def main(conf: dict, frames: FrameSet, out_dir: Path, progress: bool = True) -> FeatureSet:
     root = Path(out_dir) / "features" / frames.name
     key = {"conf": conf, "frames": json.loads((frames.root / "index.json").read_text())["key"]}
-    if (root / "index.json").is_file():
-        try:
-            if json.loads((root / "index.json").read_text()) == key:
-                return FeatureSet.load(root)
-        except CACHE_ERRORS:
-            warn(f"{root}: corrupt feature cache; extracting again")
-    kps, descs, offsets = [], [], [0]
-    extracted = thread_map(lambda i: extract(conf, frames.image(i)), range(len(frames)))
-    for k, d in tqdm(extracted, total=len(frames), desc=f"features {frames.name}", disable=not progress, leave=False):
-        kps.append(k)
-        descs.append(d.astype(np.float16))
-        offsets.append(offsets[-1] + len(k))
-    with atomic_dir(root, "features") as tmp:
+
+    def build(tmp: Path) -> None:
+        kps, descs, offsets = [], [], [0]
+        extracted = thread_map(lambda i: extract(conf, frames.image(i)), range(len(frames)))
+        for k, d in tqdm(extracted, total=len(frames), desc=f"features {frames.name}", disable=not progress,
+                         leave=False):
+            kps.append(k)
+            descs.append(d.astype(np.float16))
+            offsets.append(offsets[-1] + len(k))
         np.save(tmp / "keypoints.npy", np.concatenate(kps) if kps else np.zeros((0, 2), np.float32))
         np.save(tmp / "descriptors.npy", np.concatenate(descs) if descs else np.zeros((0, 128), np.float16))
         np.save(tmp / "offsets.npy", np.array(offsets, np.int64))
-        write_json(tmp / "index.json", key)
-    return FeatureSet.load(root)
+
+    return cached_dir(root, key, FeatureSet.load, build, "features", "feature", "extracting again")

@@ -6,15 +6,13 @@ intra-normalised, signed square root, L2. Similarity is the dot product."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from annotator.errors import CACHE_ERRORS, warn
-from annotator.io.atomic import atomic_dir, write_json
+from annotator.io.cache import cached_dir
 from annotator.matching.features import FeatureSet
 
 confs = {"vlad64": {"words": 64, "train_descriptors": 60000, "seed": 0, "top_k": 6}}
@@ -78,19 +76,15 @@ def main(conf: dict, features: dict[str, FeatureSet], out: Path) -> RetrievalInd
     reused while the settings and every recording's features are unchanged."""
     root = Path(out) / "retrieval"
     key = {"conf": conf, "features": [[name, f.key] for name, f in features.items()]}
-    if (root / "index.json").is_file():
-        try:
-            if json.loads((root / "index.json").read_text()) == key:
-                return _load(root, key, list(features))
-        except CACHE_ERRORS:
-            warn(f"{root}: corrupt retrieval cache; learning the vocabulary again")
-    vocab = Vocabulary.learn(conf, list(features.values()))
-    with atomic_dir(root, "retrieval") as tmp:
+
+    def build(tmp: Path) -> None:
+        vocab = Vocabulary.learn(conf, list(features.values()))
         np.save(tmp / "vocabulary.npy", vocab.centres)
         for name, f in features.items():
             np.save(tmp / f"global_{name}.npy", global_descriptors(vocab, f))
-        write_json(tmp / "index.json", key)
-    return _load(root, key, list(features))
+
+    return cached_dir(root, key, lambda root: _load(root, key, list(features)), build, "retrieval", "retrieval",
+                      "learning the vocabulary again")
 
 
 def _load(root: Path, key: dict, names: list[str]) -> RetrievalIndex:

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from annotator.boxes import corners
 from annotator.ingest import keyframe_indices
 from annotator.segment.transforms import SAM_MEAN, SAM_STD, ResizeLongestSide
 from annotator.synth import generate, nuisance, textures
@@ -124,16 +125,11 @@ def sampled_corrective_click(rng: np.random.Generator, pred: np.ndarray, gt: np.
     return np.array([x, y], np.float32), int(gt[y, x])
 
 
-def bbox(mask: np.ndarray) -> np.ndarray:
-    ys, xs = np.nonzero(mask)
-    return np.array([xs.min(), ys.min(), xs.max(), ys.max()], np.float32)
-
-
 def _random_prompt(rng: np.random.Generator, mask: np.ndarray, low_res: int):
     """(points (N, 2), labels (N,), mask_input (low_res, low_res) or None) for one object."""
     kind = rng.choice(["box", "click", "clicks", "box_click", "mask", "correct"], p=[0.3, 0.2, 0.15, 0.05, 0.1, 0.2])
     pts, labels, mask_input = [], [], None
-    x0, y0, x1, y1 = bbox(mask)
+    x0, y0, x1, y1 = corners(mask)
     w, h = x1 - x0 + 1, y1 - y0 + 1
     dt = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
 
@@ -209,7 +205,7 @@ class CropSampler:
     def _paste_distractor(self, img: np.ndarray, obj_mask: np.ndarray) -> np.ndarray:
         """A rescaled copy of the object near it, never on its box (+10 %): the truth stays the object."""
         rng, (h, w) = self.rng, obj_mask.shape
-        x0, y0, x1, y1 = bbox(obj_mask).astype(int)
+        x0, y0, x1, y1 = corners(obj_mask).astype(int)
         bw, bh = x1 - x0 + 1, y1 - y0 + 1
         scale = rng.uniform(0.6, 1.4)
         pw, ph = max(2, int(bw * scale)), max(2, int(bh * scale))
@@ -256,7 +252,7 @@ class CropSampler:
         rgb = self._augment(frame.rgb, obj_mask)
         h, w = rgb.shape[:2]
         nh, nw = self.transform.resized_size(h, w)
-        x0, y0, x1, y1 = bbox(obj_mask)
+        x0, y0, x1, y1 = corners(obj_mask)
         largest = max(x1 - x0 + 1, y1 - y0 + 1) * nw / w  # the object's size in the resized frame
         if self.fit_large and largest > S - 32 and rng.random() < self.fit_large:
             scale = (S - 32) / largest * rng.uniform(0.6, 1.0)
@@ -268,7 +264,7 @@ class CropSampler:
         gt_full[:nh, :nw] = cv2.resize(obj_mask.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
         if not gt_full.any():  # a thin object scaled away
             return self.sample()
-        x0, y0, x1, y1 = bbox(gt_full)
+        x0, y0, x1, y1 = corners(gt_full)
         cx = int(np.clip(rng.integers(int(x1) - S + 16, int(x0) - 15) if x1 - x0 < S - 32 else (x0 + x1) / 2 - S / 2,
                          0, 1024 - S))
         cy = int(np.clip(rng.integers(int(y1) - S + 16, int(y0) - 15) if y1 - y0 < S - 32 else (y0 + y1) / 2 - S / 2,

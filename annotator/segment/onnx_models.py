@@ -47,6 +47,13 @@ class Prompt:
     box: np.ndarray | None = None  # (4,) x0, y0, x1, y1
     mask_input: np.ndarray | None = None  # (256, 256) logits, e.g. a previous Prediction.low_res[k]
 
+    @classmethod
+    def of(cls, box=None, points=(), labels=()) -> "Prompt":
+        """A prompt from plain coordinates: a box (x0, y0, x1, y1) or None, clicks ((x, y), ...) with their labels."""
+        return cls(np.array(points, np.float32).reshape(-1, 2) if points else None,
+                   np.array(labels, np.float32) if points else None,
+                   None if box is None else np.array(box, np.float32))
+
     def sam_points(self) -> tuple[np.ndarray, np.ndarray]:
         """Points and labels as SAM encodes them: clicks, then the box as labels 2 and 3."""
         pts = np.zeros((0, 2), np.float32) if self.points is None else np.asarray(self.points,

@@ -50,6 +50,13 @@ class Predictor:
         prompt = Prompt(point_coords, point_labels, box, mask_input)
         return self.predict_batch([prompt], multimask_output)[0]
 
+    def best_mask(self, box=None, points=(), labels=()) -> tuple[np.ndarray, float]:
+        """The one mask a box or clicks (plain coordinates, image pixels) get, and its predicted IoU: the best of
+        the multimask outputs where :meth:`multimask_for` says so, else the single mask."""
+        prompt = Prompt.of(box, points, labels)
+        pred = self.predict(prompt.points, prompt.labels, prompt.box, multimask_output=self.multimask_for(prompt.box))
+        return pred.masks[pred.best], float(pred.scores[pred.best])
+
     def predict_batch(self, prompts: list[Prompt], multimask_output: bool = True) -> list[Prediction]:
         embedding, image = self._require()
         predictions = self.model.decode(embedding, prompts, multimask_output)

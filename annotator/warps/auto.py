@@ -15,7 +15,7 @@ import numpy as np
 
 from annotator.geometry import camera_centre
 from annotator.warps import colmap
-from annotator.warps.colmap import Model3D
+from annotator.reconstruction.model import Model3D
 from annotator.warps.homography import Warp, global_warp, local_warp
 
 PLANE_MIN_ANGLE_DEG = 3.0

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -27,11 +26,11 @@ from annotator.label import proposals, propagate, review, union
 from annotator.label.tracks import MaskSource
 from annotator.threads import blas_on_one_thread
 from annotator.matching import chain
-from annotator.warps import colmap, coverage
+from annotator.reconstruction import coverage, reconstruct
 
 SUMMARY = "summary.json"
 OUTPUTS = ("labels", "review.rrd", SUMMARY, "work")  # what a run writes into its --out folder
-confs = {"default": {"chain": "default", "colmap": "default", "coverage": "default", "propagate": "default",
+confs = {"default": {"chain": "default", "reconstruct": "default", "coverage": "default", "propagate": "default",
                      "proposals": "vscdnet", "union": "default"}}
 
 
@@ -42,12 +41,9 @@ class Inputs:
     reference: Path | None = None
     prompts: Path | None = None
     segmenter: str = "bundled"
-    warp: str = "auto"
     intrinsics: list[float] | None = None  # fx, fy, cx, cy at the source resolution
     query_sampling: dict | None = None  # {"stride": N} or {"keyframes": T}: the query frames labelled
     proposals: bool = True  # propose the changed objects (besides the prompted ones)
-    restrict_masks: bool = True  # cut the segmenter's masks to what each prompt allows (segment.prompt_region)
-    refine_masks: bool = True  # move the masks' boundaries to the image's edges (segment.refine)
     source: MaskSource | None = None  # instead of prompts and proposals (e.g. the exact ground truth)
 
     @cached_property
@@ -57,11 +53,11 @@ class Inputs:
         return {name: None if getattr(self, name) is None else fingerprint(getattr(self, name))
                 for name in ("query", "auxiliary", "reference")}
 
-    def key(self) -> str:
-        """Identifies what a run of these inputs produces: the recordings' content, the prompts and the options."""
-        parts = {"segmenter": self.segmenter, "warp": self.warp, "intrinsics": self.intrinsics,
+    def key(self, conf: dict) -> str:
+        """Identifies what a run of these inputs with the pipeline ``conf`` produces: the recordings' content, the
+        prompts, the options and every stage's settings."""
+        parts = {"segmenter": self.segmenter, "intrinsics": self.intrinsics, "conf": resolved(conf),
                  "query_sampling": self.query_sampling, "proposals": self.proposals,
-                 "restrict_masks": self.restrict_masks, "refine_masks": self.refine_masks,
                  "prompts": hashlib.sha1(Path(self.prompts).read_bytes()).hexdigest() if self.prompts else None}
         for name in ("query", "auxiliary", "reference"):
             path = getattr(self, name)
@@ -76,6 +72,37 @@ class Inputs:
         camera = meta["camera"]
         return cls(recs["query"], recs["auxiliary"], recs["reference"],
                    intrinsics=[camera[k] for k in ("fx", "fy", "cx", "cy")], **kwargs)
+
+
+STAGES = {"chain": chain.confs, "reconstruct": reconstruct.confs, "coverage": coverage.confs,
+          "propagate": propagate.confs, "proposals": proposals.confs, "union": union.confs}
+
+
+def make_conf(name: str = "default", warp: str = "auto", restrict_masks: bool = True,
+              refine_masks: bool = True) -> dict:
+    """The pipeline conf ``name`` with the command's options set in the stage each belongs to: ``warp`` in the
+    union's (where it is not ``homography`` a reconstruction is made), the masks' restriction to what a prompt
+    allows (``segment.prompt_region``) and their refinement on the image's edges (``segment.refine``) in
+    propagation's."""
+    conf = resolved(confs[name])
+    return dict(conf, propagate=dict(conf["propagate"], restrict_masks=restrict_masks, refine_masks=refine_masks),
+                union=dict(conf["union"], warp=warp))
+
+
+def resolved(conf: dict) -> dict:
+    """``conf`` with every stage's conf given by name looked up in that stage's ``confs`` (a dict stays)."""
+    return {stage: STAGES[stage][value] if isinstance(value, str) else value for stage, value in conf.items()}
+
+
+@dataclass
+class Job:
+    """One run of the pipeline, as a batch holds it: its inputs and its conf (``make_conf``)."""
+
+    inputs: Inputs
+    conf: dict
+
+    def key(self) -> str:
+        return self.inputs.key(self.conf)
 
 
 def check_auxiliary(inputs: Inputs) -> None:
@@ -97,7 +124,8 @@ class Result:
 def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bool = False,
          verbose: bool = False) -> Result:
     out, work = Path(out), Path(out) / "work"
-    inputs_key = inputs.key() if inputs.source is None else None
+    inputs_key = inputs.key(conf) if inputs.source is None else None
+    conf = resolved(conf)
     recordings = {"query": inputs.query, "auxiliary": inputs.auxiliary}
     if inputs.reference is not None:
         recordings["reference"] = inputs.reference
@@ -116,26 +144,32 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
         seconds[stage] = round(time.perf_counter() - clock, 2)
         clock = time.perf_counter()
 
-    matched = chain.main(chain.confs[conf["chain"]], recordings, work, targets=[r for r in recordings if r != "query"],
+    matched = chain.main(conf["chain"], recordings, work, targets=[r for r in recordings if r != "query"],
                          progress=progress, query_sampling=inputs.query_sampling)
     lap("matching")
     frames = matched.frames
     model = None
-    if inputs.warp != "homography":
+    if conf["union"]["warp"] != "homography":
         fq = frames["query"]
         intrinsics = PinholeCamera(*inputs.intrinsics, *fq.source_size).scaled(*fq.size) if inputs.intrinsics else None
-        model = colmap.reconstruct(colmap.confs[conf["colmap"]], matched, work, intrinsics, verbose=verbose)
+        model = reconstruct.main(conf["reconstruct"], matched, work, intrinsics, verbose=verbose)
         lap("colmap")
     views = None
     if model is not None and inputs.source is None and inputs.proposals and inputs.reference is not None:
-        views = coverage.main(coverage.confs[conf["coverage"]], chain.confs[conf["chain"]], model, matched,
-                              "reference", inputs.reference, work, progress)
+        coverage_conf = conf["coverage"]
+
+        def describe_reference():  # the chain's frames and features where it matched the reference, else its keyframes
+            if "reference" in matched.frames:
+                return matched.frames["reference"], matched.features["reference"]
+            return chain.describe(conf["chain"], "reference-keyframes", inputs.reference, work,
+                                  {"keyframes": coverage_conf["keyframes"]}, progress)
+
+        views = coverage.main(coverage_conf, model, matched, "reference", describe_reference, work)
         lap("coverage")
     source = inputs.source
-    propagate_conf = dict(propagate.confs[conf["propagate"]], restrict_masks=inputs.restrict_masks,
-                          refine_masks=inputs.refine_masks)
+    propagate_conf = conf["propagate"]
     if source is None and inputs.proposals:
-        source = proposals.ProposalSource(proposals.confs[conf["proposals"]], propagate_conf,
+        source = proposals.ProposalSource(conf["proposals"], propagate_conf,
                                           prompts, inputs.segmenter, given_recordings, matched.features, work,
                                           progress, views)
     elif source is None:
@@ -150,10 +184,9 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
              "reference_fingerprint": prints["reference"],
              "auxiliary": str(inputs.auxiliary.resolve()), "auxiliary_fingerprint": prints["auxiliary"],
              "prompts": str(inputs.prompts) if inputs.prompts else None, "mask_source": source.name,
-             "warp": inputs.warp, "no_change_frames": sorted(prompts.no_change_frames),
+             "warp": conf["union"]["warp"], "no_change_frames": sorted(prompts.no_change_frames),
              "proposals": source.record() if isinstance(source, proposals.ProposalSource) else None}
-    union_conf = dict(union.confs[conf["union"]], warp=inputs.warp, colmap=colmap.confs[conf["colmap"]])
-    labels, records = union.main(union_conf, union.Inputs(matched, model, tracks, prompts.no_change_frames,
+    labels, records = union.main(conf["union"], union.Inputs(matched, model, tracks, prompts.no_change_frames,
                                                           f"annotate pair ({source.name})", extra), out, force)
     lap("union")
     rrd = review.write(out / "review.rrd", matched, model, tracks, records, extra["proposals"], views)
@@ -162,24 +195,15 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
                "frames_with_change": sum(bool(r["ids"].any()) for r in records),
                "frames_flagged": sum(bool(r["flags"]) for r in records), "labels": str(labels),
                "coco": str(labels / "coco.json"), "review": str(rrd),
-               "reconstruction": colmap.summary(model, frames) if model is not None else None,
+               "reconstruction": reconstruct.summary(model, frames) if model is not None else None,
                "reference_views": views.summary() if views is not None else None,
                "recomputed_objects": getattr(source, "recomputed", None),
                "per_object": {t.id: {"kind": t.kind, "source": t.source, "frames": len(t.masks), "stops": t.stops}
                               for t in tracks},
-               "proposals": _proposal_counts(extra["proposals"]),
+               "proposals": source.counts() if isinstance(source, proposals.ProposalSource) else None,
                "seconds": seconds, "inputs_key": inputs_key}
     write_json(out / SUMMARY, summary)  # last: a finished run (what 'annotate batch' skips on a rerun)
     return Result(summary, tracks)
-
-
-def _proposal_counts(record: dict | None) -> dict | None:
-    """Candidates per status, the details (figures, ids, what a rejection measured) left out: e.g.
-    "rejected: not seen in the reference" apart from "rejected: mostly unchanged"."""
-    if record is None:
-        return None
-    statuses = [re.sub(r"\d+(\.\d+)?", "N", c["status"].split(" (")[0].split(",")[0]) for c in record["candidates"]]
-    return {s: statuses.count(s) for s in sorted(set(statuses))}
 
 
 def table(result: dict) -> str:
@@ -193,7 +217,7 @@ def table(result: dict) -> str:
         lines.append(f"  object {oid} ({o['kind']}, {o['source']}): segmented in {o['frames']} frames; "
                      f"propagation: {stops}")
     if result["reconstruction"] is not None:
-        lines.append("  " + colmap.summary_line(result["reconstruction"]))
+        lines.append("  " + reconstruct.summary_line(result["reconstruction"]))
     if result.get("reference_views") is not None:
         lines.append("  " + coverage.summary_line(result["reference_views"]))
     lines += [f"labels: {result['labels']} (COCO-RLE: {result['coco']})", f"review: {result['review']}  "

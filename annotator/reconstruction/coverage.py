@@ -19,42 +19,41 @@ front of the camera, so the test errs towards "seen" (it can only keep a proposa
 from __future__ import annotations
 
 import hashlib
-import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from annotator.errors import CACHE_ERRORS
 from annotator.geometry import project
-from annotator.ingest import keyframes_within
-from annotator.io.atomic import atomic_file
-from annotator.matching import chain, match
+from annotator.ingest import FrameSet, keyframes_within
+from annotator.io.cache import cached_npz
+from annotator.matching import match
 from annotator.matching.features import FeatureSet
 from annotator.matching.retrieval import RetrievalIndex
+from annotator.reconstruction.model import Model3D
+from annotator.reconstruction.poses import absolute_pose, correspondences, pinhole_camera
 from annotator.signals import import_pycolmap
-from annotator.warps import colmap
-from annotator.warps.colmap import Model3D
 
 confs = {"default": {"keyframes": 40, "top_k": 5, "min_inliers": 30, "min_registered": 0.75, "min_share": 0.5,
-                     "match": match.confs["mnn-ratio"]}}
+                     "min_depth": 0.05, "match": match.confs["mnn-ratio"]}}
 # min_inliers 30 (twice the reconstruction's own 15): cross-recording poses rest on fewer, wider-baseline
 # matches; min_registered 0.75: with a quarter of the reference's views unknown, "no registered view sees it"
 # no longer means "the reference never shows it"; min_share 0.5: a majority of the object's points in one
-# view. All set before measuring, not tuned.
+# view; min_depth: how far in front of a camera a point must lie to count as seen (the reconstruction's units).
+# All set before measuring, not tuned.
 
 
 @dataclass
 class ViewCoverage:
     """The registered keyframes of one recording (``poses``: working frame -> cam_from_world) among its
-    ``keyframes`` tried, in the coordinates of ``model``."""
+    ``keyframes`` tried, in the coordinates of ``model``; ``conf`` the stage's (its bars)."""
 
+    conf: dict
     recording: str
     model: Model3D
     keyframes: list[int]
     poses: dict[int, np.ndarray] = field(default_factory=dict)
-    min_registered: float = confs["default"]["min_registered"]
-    min_share: float = confs["default"]["min_share"]
 
     @property
     def registered_share(self) -> float:
@@ -63,7 +62,7 @@ class ViewCoverage:
     @property
     def usable(self) -> bool:
         """Enough of the recording's views are known for "none of them sees it" to mean something."""
-        return self.model.ok and self.registered_share >= self.min_registered
+        return self.model.ok and self.registered_share >= self.conf["min_registered"]
 
     def shares(self, points: np.ndarray) -> np.ndarray:
         """Per registered keyframe (in frame order): the share of ``points`` (N, 3) in its view."""
@@ -71,7 +70,7 @@ class ViewCoverage:
         out = []
         for f in sorted(self.poses):
             uv, z = project(camera, self.poses[f], points)
-            inside = (z > 0.05) & (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & \
+            inside = (z > self.conf["min_depth"]) & (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & \
                 (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
             out.append(float(inside.mean()) if len(points) else 0.0)
         return np.array(out)
@@ -81,7 +80,7 @@ class ViewCoverage:
         told (too few views registered, or no points)."""
         if not self.usable or len(points) == 0:
             return None
-        return bool((self.shares(points) >= self.min_share).any())
+        return bool((self.shares(points) >= self.conf["min_share"]).any())
 
     def summary(self) -> dict:
         return {"recording": self.recording, "registered": len(self.poses), "keyframes": len(self.keyframes),
@@ -94,45 +93,33 @@ def summary_line(s: dict) -> str:
                    "; too few to tell which places the reference never shows (no proposal rejected for it)")
 
 
-def main(conf: dict, chain_conf: dict, model: Model3D, matched, recording: str, path: Path, out: Path,
-         progress: bool = True) -> ViewCoverage:
-    """Register the keyframes of ``recording`` (at ``path``) into ``model``, built from ``matched`` (the
-    matching chain's result, run with ``chain_conf``). Its frames and features are the chain's where the job
-    matched it, else its keyframes are decoded and described here; the poses are cached under
-    ``out/coverage`` on the conf, the reconstruction and the features."""
+def main(conf: dict, model: Model3D, matched, recording: str,
+         describe: Callable[[], tuple[FrameSet, FeatureSet]], out: Path) -> ViewCoverage:
+    """Register the keyframes of ``recording`` into ``model``, built from ``matched`` (the matching chain's
+    result); ``describe`` gives the recording's frames and features (called only where the model is usable: the
+    chain's where the job matched it, else its keyframes described). The poses are cached under ``out/coverage``
+    on the conf, the reconstruction and the features."""
     if not model.ok:
-        return ViewCoverage(recording, model, [])
-    if recording in matched.frames:
-        frames, features = matched.frames[recording], matched.features[recording]
-    else:
-        frames, features = chain.describe(chain_conf, f"{recording}-keyframes", path, out,
-                                          {"keyframes": conf["keyframes"]}, progress)
+        return ViewCoverage(conf, recording, model, [])
+    frames, features = describe()
     if tuple(frames.size) != (model.camera.width, model.camera.height):  # another camera: the intrinsics differ
-        return ViewCoverage(recording, model, [])
+        return ViewCoverage(conf, recording, model, [])
     keyframes = keyframes_within(len(frames), conf["keyframes"])
-    coverage = ViewCoverage(recording, model, keyframes, min_registered=conf["min_registered"],
-                            min_share=conf["min_share"])
+    coverage = ViewCoverage(conf, recording, model, keyframes)
     known = {r: f for r, f in matched.features.items() if r != recording}
-    key = hashlib.sha1(json.dumps([conf, features.key, {r: f.key for r, f in sorted(known.items())},
-                                   matched.retrieval.key, model.camera.to_dict(),
-                                   hashlib.sha1(np.ascontiguousarray(model.points).tobytes()).hexdigest()],
-                                  sort_keys=True).encode()).hexdigest()
-    cache = Path(out) / "coverage" / f"{recording}.npz"
-    try:
-        with np.load(cache) as saved:
-            if str(saved["key"]) == key:
-                coverage.poses = {int(f): T for f, T in zip(saved["frames"], saved["poses"])}
-                return coverage
-    except CACHE_ERRORS:
-        pass
-    described = matched.retrieval.descriptors.get(recording)  # the chain's, where it matched the recording
-    descriptors = {i: described[i] if described is not None else matched.retrieval.vocabulary.vlad(
-        features.descriptors(i)) for i in keyframes}
-    coverage.poses = _register(conf, model, keyframes, features, known, descriptors, matched.retrieval)
-    done = sorted(coverage.poses)
-    with atomic_file(cache) as tmp:
-        np.savez(tmp, key=np.array(key), frames=np.array(done, int),
-                 poses=np.array([coverage.poses[f] for f in done]).reshape(-1, 4, 4))
+    key = [conf, features.key, {r: f.key for r, f in sorted(known.items())}, matched.retrieval.key,
+           model.camera.to_dict(), hashlib.sha1(np.ascontiguousarray(model.points).tobytes()).hexdigest()]
+
+    def build() -> tuple[dict[int, np.ndarray], dict[str, np.ndarray]]:
+        described = matched.retrieval.descriptors.get(recording)  # the chain's, where it matched the recording
+        descriptors = {i: described[i] if described is not None else matched.retrieval.vocabulary.vlad(
+            features.descriptors(i)) for i in keyframes}
+        poses = _register(conf, model, keyframes, features, known, descriptors, matched.retrieval)
+        done = sorted(poses)
+        return poses, {"frames": np.array(done, int), "poses": np.array([poses[f] for f in done]).reshape(-1, 4, 4)}
+
+    coverage.poses = cached_npz(Path(out) / "coverage" / f"{recording}.npz", key,
+                                lambda saved: {int(f): T for f, T in zip(saved["frames"], saved["poses"])}, build)
     return coverage
 
 
@@ -148,13 +135,13 @@ def _register(conf: dict, model: Model3D, keyframes: list[int], features: Featur
     if not known:
         return {}
     database = np.stack([retrieval.descriptors[rec][f] for rec, f in known])
-    cam = colmap.pinhole_camera(model.camera)
+    cam = pinhole_camera(model.camera)
     poses = {}
     for i in keyframes:
         nearest = [known[k] for k in np.argsort(-(database @ descriptors[i]))[:conf["top_k"]]]
-        kp_ids, pt_ids = colmap.correspondences(conf["match"], model, features.descriptors(i),
-                                                 [(rec, f, model_features[rec]) for rec, f in nearest])
-        found = colmap.absolute_pose(cam, features.keypoints(i)[kp_ids], model.points[pt_ids], conf["min_inliers"])
+        kp_ids, pt_ids = correspondences(conf["match"], model, features.descriptors(i),
+                                          [(rec, f, model_features[rec]) for rec, f in nearest])
+        found = absolute_pose(cam, features.keypoints(i)[kp_ids], model.points[pt_ids], conf["min_inliers"])
         if found is not None:
             poses[i] = found[0]
     return poses
