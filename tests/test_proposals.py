@@ -481,3 +481,59 @@ def test_pair_without_prompts_proposes_the_changed_objects_and_a_prompts_file_wi
     text = capsys.readouterr().out
     assert "biased toward the model" in text
     assert json.loads(text.strip().splitlines()[-1])["pairs"][0]["biased"]
+
+
+class _SweepFeatures:
+    """Six photos of a room: photos 0 and 4 show the same place (the same keypoints and descriptors), and so do
+    1 and 5; the others share nothing with any photo."""
+
+    shows = {0: 0, 1: 1, 2: 2, 3: 3, 4: 0, 5: 1}  # photo -> the place it shows
+
+    def __init__(self):
+        grid = np.stack(np.meshgrid(np.arange(8, 320, 24), np.arange(8, 240, 24)), -1).reshape(-1, 2)
+        self.grid, self.n = grid.astype(np.float32), len(grid)
+
+    def keypoints(self, frame: int) -> np.ndarray:
+        return self.grid
+
+    def descriptors(self, frame: int) -> np.ndarray:
+        return np.eye(4 * self.n, dtype=np.float32)[self.shows[frame] * self.n:(self.shows[frame] + 1) * self.n]
+
+    def global_descriptors(self) -> np.ndarray:
+        return np.stack([np.eye(6, dtype=np.float32)[self.shows[f]] for f in range(6)])
+
+
+def test_a_photo_sweep_links_sightings_far_apart_and_keeps_a_confident_single_view():
+    """Photos 0 and 4 see one place: the object there is one proposal seen twice, though 4 photos apart (retrieval
+    finds the pair). A confident sighting on photo 2, whose place no other photo shows, is kept as a single view;
+    one on photo 1, whose place photo 5 shows unmarked, is not."""
+    box = (100.0, 80.0, 160.0, 140.0)
+    found = [Candidate("appeared", "query", 0, box, 0.02, 0.8), Candidate("appeared", "query", 4, box, 0.02, 0.8),
+             Candidate("appeared", "query", 2, box, 0.02, 0.95), Candidate("appeared", "query", 1, box, 0.02, 0.95)]
+    frames = {"query": FrameSet("query", Path("unused"), "photos", list(range(6)), (320, 240), (320, 240), None, 6)}
+    maps = ChangeMaps(0.5, {"appeared": list(range(6))}, {})  # 6 keyframes: 2 sightings needed
+    features = _SweepFeatures()
+    conf = confs["vscdnet"]
+    proposals = group(conf, found, maps, frames, {"query": features}, propagate_confs["default"],
+                      {"query": features.global_descriptors()})
+    by_frames = {tuple(p.frames): p for p in proposals}
+    assert set(by_frames) == {(0, 4), (1,), (2,)}
+    assert by_frames[(0, 4)].confirmed and not by_frames[(0, 4)].single_view
+    assert by_frames[(2,)].single_view and not by_frames[(1,)].single_view
+    without = group(dict(conf, link_views=0), found, maps, frames, {"query": features}, propagate_confs["default"],
+                    {"query": features.global_descriptors()})
+    assert {tuple(p.frames) for p in without} == {(0,), (1,), (2,), (4,)}  # neighbours only: never linked
+
+
+def test_a_tracked_single_view_is_kept_and_flagged_and_one_another_view_shows_is_rejected(tmp_path):
+    maps, frames = _maps_and_frames()  # 3 keyframes: 2 sightings needed
+    box = Candidate("appeared", "query", 0, (0.0, 0.0, 1.0, 1.0), 0.01, 0.95)
+    source = ProposalSource(confs["vscdnet"], {}, Prompts(), "bundled", {}, {}, tmp_path)
+    once, seen_elsewhere = (Proposal("appeared", "query", [0], box, 0.95, oid, single_view=single)
+                            for oid, single in ((128, True), (129, False)))
+    source.proposals = [once, seen_elsewhere]
+    tracks = [_track(128, {0: slice(10, 40)}), _track(129, {0: slice(50, 60)})]  # both on the changed half
+    kept = source._merged(tracks, {128: once, 129: seen_elsewhere}, {"query": frames}, maps)
+    assert [t.id for t in kept] == [128] and kept[0].single_view and kept[0].record()["single_view"]
+    assert once.status is Status.SINGLE_VIEW and once.confirmed and once.record()["single_view"] is True
+    assert seen_elsewhere.status is Status.FEW_KEYFRAMES and not seen_elsewhere.confirmed

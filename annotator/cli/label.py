@@ -50,6 +50,26 @@ def cmd_review(args) -> None:
 def cmd_eval_labels(args) -> None:
     from annotator.eval import labels
 
+    if args.no_change is not None:
+        from annotator.eval import real_labels
+
+        with opt.work_folder(args.work, [args.no_change]) as work:
+            result = real_labels.no_change(args.no_change, work / "no_change", args.warp, progress=not args.quiet)
+        for r in result["sets"]:
+            print(f"{r['scene']}: {r['frames_with_change']} of {r['frames']} query frames labelled with change")
+        print(json.dumps(result))
+        return
+    if args.real is not None:
+        from annotator.eval import real_labels
+
+        if args.mode == "auto+fix":
+            raise InputError("--real: --mode auto or oracle (auto+fix needs the exact objects of generated pairs)")
+        with opt.work_folder(args.work, [args.real]) as work:
+            result = real_labels.main(args.real, work / "real", args.mode, args.warp, progress=not args.quiet)
+        if not args.json:
+            print(real_labels.table(result))
+        print(json.dumps(result))
+        return
     with opt.work_folder(args.work, [args.data]) as work:
         pairs = opt.held_out_pairs(args, work)
         result = labels.main(pairs, work / "runs", args.mode, args.warp, args.segmenter, progress=not args.quiet)
@@ -118,6 +138,12 @@ def add_commands(sub, evaluate, bench) -> None:
     opt.add_warp(e)
     e.add_argument("--segmenter", default="bundled")
     e.add_argument("--data", type=Path, help="label these generated pairs instead of generating")
+    e.add_argument("--real", type=Path, metavar="DIR",
+                   help="instead: the real room revisits with object masks (DIR/obchange_masks, DIR/obchange; e.g. "
+                        "../shared/data/real), their masked frames scored")
+    e.add_argument("--no-change", type=Path, metavar="DIR",
+                   help="instead: real no-change photo sets (DIR/<set>/*.jpg, e.g. ../shared/data/real_train/"
+                        "hope_nochange), no prompts: the query frames labelled with change (false alarms)")
     e.add_argument("--work", type=Path, help="keep pairs and runs here (reruns reuse them)")
     opt.add_json(e)
     e.set_defaults(func=cmd_eval_labels)

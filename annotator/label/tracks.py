@@ -33,6 +33,7 @@ class ObjectTrack:
     stops: list[str] = field(default_factory=list)  # why propagation ended, each way
     label: str = ""
     unmarked: set[int] = field(default_factory=set)  # proposals: frames where VSCDNet does not mark the mask
+    single_view: bool = False  # a proposal seen on one view only, where no other view shows its place
 
     def record(self) -> dict:
         """What labels.json says of the object."""
@@ -41,6 +42,8 @@ class ObjectTrack:
                   "propagation_stopped": self.stops}
         if self.unmarked:
             record["unmarked_frames"] = sorted(self.unmarked)
+        if self.single_view:
+            record["single_view"] = True
         return record
 
     def save(self, path: Path, key: str) -> None:

@@ -45,6 +45,7 @@ confs = {"default": {"warp": "auto", "sources": 3, "min_pixels": 30, "agree_iou"
 COLMAP_MODES = ("colmap-hull", "colmap-plane")
 PER_SOURCE_MODES = ("homography-local", "homography-global", "colmap-plane")  # the hull is one for all sources
 UNMARKED = "not marked by VSCDNet"
+SINGLE_VIEW = "single view"  # a proposal seen once, where no other view shows its place: a person confirms it
 
 
 @dataclass
@@ -134,6 +135,8 @@ class _Disappeared:
             flags.append("low predicted IoU")
         if any(j in track.unmarked for j in sources):
             flags.append(UNMARKED)
+        if track.single_view:
+            flags.append(SINGLE_VIEW)
         confidence = frame_match.confidence * (agreement if len(warped) > 1 else 0.5) * score
         return mask, {"sources": rows, "agreement": round(agreement, 3), "confidence": round(confidence, 3),
                       "flags": flags, "warped": warped}
@@ -191,7 +194,7 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
                     continue
                 flags = (["low predicted IoU"] if t.scores[q] < conf["low_iou"] else []) + \
                     (["cut by the border"] if touches_border(t.masks[q]) else []) + \
-                    ([UNMARKED] if q in t.unmarked else [])
+                    ([UNMARKED] if q in t.unmarked else []) + ([SINGLE_VIEW] if t.single_view else [])
                 ids[t.masks[q] & (ids == 0)] = t.id
                 rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
                                         "sources": [{"frame": frame, "mode": "segmented in the query",

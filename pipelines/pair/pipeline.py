@@ -171,7 +171,7 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
     if source is None and inputs.proposals:
         source = proposals.ProposalSource(conf["proposals"], propagate_conf,
                                           prompts, inputs.segmenter, given_recordings, matched.features, work,
-                                          progress, views)
+                                          progress, views, matched.retrieval.descriptors)
     elif source is None:
         source = propagate.PromptSource(propagate_conf, prompts, inputs.segmenter,
                                         matched.features, work / "objects", progress)

@@ -43,7 +43,7 @@ confs = {"vscdnet": {"model": "bundled", "keyframes": 32, "min_area": 0.002, "li
                      "split_gap": 0.25, "split_inside": 0.7, "merge_iou": 0.5, "first_id": 128, "max_objects": 128,
                      "clicked": ["appeared"], "part_held": 0.8, "part_grown": [1.1, 6.0],
                      "close_gap": 0.03, "clicked_evidence": 0.25,
-                     "min_marked_share": 0.5, "distinct_iou": 0.5, "split_min_depth": 2.0}}
+                     "min_marked_share": 0.5, "distinct_iou": 0.5, "split_min_depth": 2.0, "link_views": 3}}
 # How each setting was chosen (on which validation pairs, with what figures): CHANGELOG.md, "Proposals' settings".
 # min_marked_share (a tracked proposal's keyframes VSCDNet must mark), distinct_iou (two split masks are one object
 # above it), split_min_depth (px: a region's peak too shallow to click): set before measuring, not tuned.

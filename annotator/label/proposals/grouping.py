@@ -1,5 +1,8 @@
-"""Candidates linked into proposals: the same object on neighbouring keyframes of one recording (the feature
-motion carries one box onto the other), a group confirmed by how often or how surely it is seen."""
+"""Candidates linked into proposals: the same object on two keyframes of one recording that see the same place
+(neighbours, or the ``link_views`` most alike by retrieval: a photo sweep shows a place on photos far apart) where
+the feature motion carries one box onto the other; a group confirmed by how often or how surely it is seen. A
+confident group seen once on a recording of a few views (fewer than ``keyframes``: photographs), where no other
+view shows its place, is a **single view**: kept, for a person to confirm."""
 
 from __future__ import annotations
 
@@ -21,9 +24,50 @@ def needed(conf: dict, maps: ChangeMaps, kind: str) -> int:
     return max(2, min(conf["confirm_frames"], round(conf["confirm_frames"] * share)))
 
 
+def alike(conf: dict, fs: FrameSet, descriptors: np.ndarray | None, keyframes: list[int]) -> dict[int, set[int]]:
+    """Per source keyframe, the ``link_views`` other ``keyframes`` most alike to it by retrieval (``descriptors``:
+    the recording's global descriptors per working frame; None: no retrieval, no such views)."""
+    if descriptors is None or not conf["link_views"] or len(keyframes) < 2:
+        return {a: set() for a in keyframes}
+    g = np.asarray(descriptors)[[fs.working_frame(f) for f in keyframes]]
+    sim = g @ g.T
+    np.fill_diagonal(sim, -np.inf)
+    return {a: {keyframes[j] for j in np.argsort(-sim[i], kind="stable")[:conf["link_views"]]}
+            for i, a in enumerate(keyframes)}
+
+
+def views(conf: dict, fs: FrameSet, descriptors: np.ndarray | None, keyframes: list[int]) -> dict[int, set[int]]:
+    """Per source keyframe, the others that may show the same place: its ``link_gap`` neighbours either way and
+    those most alike by retrieval (:func:`alike`)."""
+    near = alike(conf, fs, descriptors, keyframes)
+    for k, a in enumerate(keyframes):
+        near[a] |= set(keyframes[max(0, k - conf["link_gap"]):k] + keyframes[k + 1:k + 1 + conf["link_gap"]])
+    return near
+
+
+def shown_elsewhere(c: Candidate, others: set[int], fs: FrameSet, motion: Motion, min_visible: float) -> bool:
+    """Whether the feature motion carries ``c``'s box into one of the ``others`` keyframes, at least
+    ``min_visible`` of it inside that frame: another view shows its place."""
+    box = fs.to_working(c.box)
+    for b in sorted(others):
+        moved, _ = motion.move_box(box, fs.working_frame(c.frame), fs.working_frame(b), fs.size)
+        if moved is None:
+            continue
+        inside = clipped(moved, fs.size)
+        area = max((moved[2] - moved[0]) * (moved[3] - moved[1]), 1e-6)
+        if (inside[2] > inside[0] and inside[3] > inside[1]
+                and (inside[2] - inside[0]) * (inside[3] - inside[1]) >= min_visible * area):
+            return True
+    return False
+
+
 def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str, FrameSet],
-          features: dict[str, FeatureSet], motion_conf: dict) -> list[Proposal]:
-    """Candidates linked across neighbouring keyframes into proposals (confirmed or rejected), ids assigned."""
+          features: dict[str, FeatureSet], motion_conf: dict,
+          descriptors: dict[str, np.ndarray] | None = None) -> list[Proposal]:
+    """Candidates linked into proposals (confirmed or rejected), ids assigned; ``descriptors``: the recordings'
+    global descriptors per working frame (the retrieval's), for the views alike."""
+    descriptors = descriptors or {}
+    motions = {rec: Motion(motion_conf, features[rec]) for rec in {c.recording for c in found}}
     parent = list(range(len(found)))
 
     def root(i: int) -> int:
@@ -35,9 +79,11 @@ def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str
     for kind, rec in {(c.kind, c.recording) for c in found}:
         members = [i for i, c in enumerate(found) if c.kind == kind and c.recording == rec]
         keyframes = sorted({found[i].frame for i in members})
-        fs, motion = frames[rec], Motion(motion_conf, features[rec])
+        fs, motion = frames[rec], motions[rec]
+        similar = alike(conf, fs, descriptors.get(rec), keyframes)
         for k, a in enumerate(keyframes):
-            for b in keyframes[k + 1:k + 1 + conf["link_gap"]]:
+            alike_later = {b for b in keyframes[k + 1:] if b in similar[a] or a in similar[b]}
+            for b in dict.fromkeys(keyframes[k + 1:k + 1 + conf["link_gap"]] + sorted(alike_later)):
                 wa, wb = fs.working_frame(a), fs.working_frame(b)
                 for i in (i for i in members if found[i].frame == a):
                     moved, _ = motion.move_box(fs.to_working(found[i].box), wa, wb, fs.size)
@@ -65,6 +111,14 @@ def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str
         elif len(seen) < needed(conf, maps, best.kind) and score < conf["confirm_score"]:
             p.decide(Status.UNCONFIRMED, f"rejected: seen on {len(seen)} keyframe(s), best mean probability "
                                          f"{score:.2f} < {conf['confirm_score']}")
+        elif len(seen) < needed(conf, maps, best.kind) and len(maps.frames.get(best.kind, [])) < conf["keyframes"]:
+            # confident, seen too rarely on a recording of a few views: does another view show its place? (In a
+            # video's keyframes every place is seen again, so one sighting there is no single view.)
+            fs, run = frames[best.recording], maps.frames.get(best.kind, [])
+            others = views(conf, fs, descriptors.get(best.recording), run)
+            p.single_view = not any(shown_elsewhere(c, others.get(c.frame, set()) - set(seen), fs,
+                                                    motions[best.recording], motion_conf["min_visible"])
+                                    for c in sightings)
         proposals.append(p)
     proposals.sort(key=lambda p: (not p.confirmed, p.kind, p.frames[0], p.best.box))
     for n, p in enumerate(p for p in proposals if p.confirmed):

@@ -18,6 +18,7 @@ class Status(str, Enum):
     CONFIRMED = "confirmed"
     CORRECTED = "confirmed, corrected by the prompts file"
     KEPT = "confirmed, kept by the prompts file"
+    SINGLE_VIEW = "confirmed, single view"
     REMOVED = "removed by the prompts file"
     PERSONS_OBJECT = "dropped: a person's object is there"
     MERGED = "merged into another proposal"
@@ -30,7 +31,7 @@ class Status(str, Enum):
     NOT_IN_REFERENCE = "rejected: not seen in the reference"
 
 
-CONFIRMED = (Status.CONFIRMED, Status.CORRECTED, Status.KEPT)
+CONFIRMED = (Status.CONFIRMED, Status.CORRECTED, Status.KEPT, Status.SINGLE_VIEW)
 UNTRACKED = (Status.DISAPPEARED_PLACE, Status.UNCONFIRMED, Status.TOO_MANY)  # rejected as a group, before tracking
 
 
@@ -64,6 +65,7 @@ class Proposal:
     sightings: list[Candidate] = field(default_factory=list)  # the largest one per keyframe: the object's prompts
     evidence: float | None = None  # the share of its track's keyframes where VSCDNet marks its mask (tracked ones)
     in_reference: bool | None = None  # appeared: whether a reference view shows its 3-D points (None: not known)
+    single_view: bool = False  # seen on fewer keyframes than needed, and no other view of the place was found
 
     def prompt(self) -> ObjectPrompt:
         """A box (or a click) on every keyframe it was seen on: propagation restarts from each, so the track
@@ -79,7 +81,8 @@ class Proposal:
                 "click": [round(v, 1) for v in self.best.point] if self.best.point else None,
                 "score": round(self.score, 3),
                 "evidence": None if self.evidence is None else round(self.evidence, 3),
-                "in_reference": self.in_reference, "status": self.note or self.status.value}
+                "in_reference": self.in_reference, "single_view": self.single_view,
+                "status": self.note or self.status.value}
 
     @property
     def confirmed(self) -> bool:

@@ -46,10 +46,10 @@ class ProposalSource(MaskSource):
 
     def __init__(self, conf: dict, propagate_conf: dict, prompts: Prompts, segmenter: str,
                  recordings: dict[str, Path], features: dict[str, FeatureSet], work: Path, progress: bool = True,
-                 coverage: ViewCoverage | None = None):
+                 coverage: ViewCoverage | None = None, descriptors: dict[str, np.ndarray] | None = None):
         self.conf, self.propagate_conf, self.prompts, self.segmenter = conf, propagate_conf, prompts, segmenter
         self.recordings, self.features, self.work, self.progress = recordings, features, Path(work), progress
-        self.coverage = coverage
+        self.coverage, self.descriptors = coverage, descriptors  # the retrieval's global descriptors, per recording
         self.proposals: list[Proposal] = []
         self.recomputed: list[int] = []
 
@@ -71,7 +71,7 @@ class ProposalSource(MaskSource):
         maps = change_maps.main(self.conf, self.recordings, self.work / "proposals", self.progress)
         found = separate(self.conf, candidates(self.conf, maps), frames, self.segmenter,
                          self.propagate_conf["restrict_masks"])
-        self.proposals = group(self.conf, found, maps, frames, self.features, self.propagate_conf)
+        self.proposals = group(self.conf, found, maps, frames, self.features, self.propagate_conf, self.descriptors)
         click_parts(self.conf, self.proposals, frames, self.segmenter, self.propagate_conf["restrict_masks"])
         proposed = {p.id: p for p in self.proposals if p.confirmed}
         corrections = {o.id: o for o in self.prompts.objects if o.id in proposed}
@@ -138,6 +138,11 @@ class ProposalSource(MaskSource):
                 continue
             if rejection is not None:
                 p.decide(Status.KEPT, f"confirmed, kept by the prompts file (else rejected: {rejection[1]})")
+            elif len(p.frames) < needed(self.conf, maps, t.kind):  # kept as a single view (_rejection)
+                t.single_view = True
+                p.decide(Status.SINGLE_VIEW, f"confirmed, single view: seen on {len(p.frames)} keyframe(s), no "
+                                             "other view shows its place (confirm it, or remove it in the prompts "
+                                             "file)")
             t.unmarked = unmarked(t, marked)
             out.append(t)
         return out
@@ -145,8 +150,8 @@ class ProposalSource(MaskSource):
     def _rejection(self, track: ObjectTrack, p: Proposal, maps: ChangeMaps,
                    marked: dict[int, bool]) -> tuple[Status, str] | None:
         """Why a tracked proposal is not an object, and in words (None: it is one)."""
-        if len(p.frames) < needed(self.conf, maps, track.kind):
-            return Status.FEW_KEYFRAMES, f"seen on {len(p.frames)} keyframe(s) only"
+        if len(p.frames) < needed(self.conf, maps, track.kind) and not p.single_view:
+            return Status.FEW_KEYFRAMES, f"seen on {len(p.frames)} keyframe(s) only (another view shows its place)"
         if p.evidence is not None and p.evidence < self.conf["min_marked_share"]:
             return Status.UNCHANGED, f"mostly unchanged (VSCDNet marks its mask on {sum(marked.values())} of " \
                                      f"{len(marked)} keyframes)"
