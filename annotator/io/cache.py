@@ -54,18 +54,35 @@ def cached_dir(root: Path, key, load: Callable[[Path], T], build: Callable[[Path
     return load(root)
 
 
-def cached_npz(path: Path, key, load: Callable[[np.lib.npyio.NpzFile], T],
-               build: Callable[[], tuple[T, dict[str, np.ndarray]]]) -> T:
-    """A stage's result in one ``.npz`` file that holds its key: ``load(arrays)`` where the file's key is
-    ``digest(key)``; else ``build()`` gives the result and the arrays to keep, written under a temporary name."""
-    text = digest(key)
+def load_npz(path: Path, key, load: Callable[[np.lib.npyio.NpzFile], T], what: str | None = None,
+             again: str = "making it again") -> T | None:
+    """``load(arrays)`` of the ``.npz`` at ``path`` where it holds ``digest(key)``; None where it is missing, made
+    from another key, or damaged (then with a warning naming ``what``, where given)."""
+    if not Path(path).is_file():
+        return None
     try:
         with np.load(path) as saved:
-            if str(saved["key"]) == text:
-                return load(saved)
+            return load(saved) if str(saved["key"]) == digest(key) else None
     except CACHE_ERRORS:
-        pass
-    result, arrays = build()
+        if what:
+            warn(f"{path}: corrupt {what} cache; {again}")
+        return None
+
+
+def save_npz(path: Path, key, arrays: dict[str, np.ndarray]) -> None:
+    """``arrays`` and ``digest(key)`` in one ``.npz``, written under a temporary name and renamed."""
     with atomic_file(path) as tmp:
-        np.savez_compressed(tmp, key=np.array(text), **arrays)
+        np.savez_compressed(tmp, key=np.array(digest(key)), **arrays)
+
+
+def cached_npz(path: Path, key, load: Callable[[np.lib.npyio.NpzFile], T],
+               build: Callable[[], tuple[T, dict[str, np.ndarray]]], what: str | None = None,
+               again: str = "making it again") -> T:
+    """A stage's result in one ``.npz`` file that holds its key (:func:`load_npz`); else ``build()`` gives the
+    result and the arrays to keep (:func:`save_npz`)."""
+    found = load_npz(path, key, load, what, again)
+    if found is not None:
+        return found
+    result, arrays = build()
+    save_npz(path, key, arrays)
     return result

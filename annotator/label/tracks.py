@@ -16,9 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from annotator.errors import CACHE_ERRORS
 from annotator.ingest import FrameSet
-from annotator.io.atomic import atomic_file
+from annotator.io.cache import load_npz, save_npz
 
 
 @dataclass
@@ -49,30 +48,26 @@ class ObjectTrack:
     def save(self, path: Path, key: str) -> None:
         frames = sorted(self.masks)
         shape = next(iter(self.masks.values())).shape if frames else (0, 0)
-        with atomic_file(path) as tmp:
-            np.savez_compressed(tmp, key=np.array(key), frames=np.array(frames, np.int64),
-                                scores=np.array([self.scores[f] for f in frames], np.float32),
-                                shape=np.array(shape, np.int64),
-                                bits=np.stack([np.packbits(self.masks[f]) for f in frames]) if frames
-                                else np.zeros((0, 0), np.uint8),
-                                meta=np.array(json.dumps({"stops": self.stops, "prompt_frames": self.prompt_frames})))
+        save_npz(path, key, {"frames": np.array(frames, np.int64),
+                             "scores": np.array([self.scores[f] for f in frames], np.float32),
+                             "shape": np.array(shape, np.int64),
+                             "bits": np.stack([np.packbits(self.masks[f]) for f in frames]) if frames
+                             else np.zeros((0, 0), np.uint8),
+                             "meta": np.array(json.dumps({"stops": self.stops, "prompt_frames": self.prompt_frames}))})
 
     @classmethod
     def load(cls, path: Path, key: str, base: "ObjectTrack") -> "ObjectTrack | None":
         """The cached track at ``path`` when it was made from ``key`` (else None)."""
-        try:
-            d = np.load(path)
-            if str(d["key"]) != key:
-                return None
+        def read(d) -> "ObjectTrack":
             shape = tuple(int(v) for v in d["shape"])
             n = shape[0] * shape[1]
             masks = {int(f): np.unpackbits(b)[:n].reshape(shape).astype(bool) for f, b in zip(d["frames"], d["bits"])}
             meta = json.loads(str(d["meta"]))
-        except CACHE_ERRORS:
-            return None
-        scores = {int(f): float(s) for f, s in zip(d["frames"], d["scores"])}
-        return cls(base.id, base.kind, base.recording, masks, scores, base.source, meta["prompt_frames"],
-                   meta["stops"], base.label)
+            scores = {int(f): float(s) for f, s in zip(d["frames"], d["scores"])}
+            return cls(base.id, base.kind, base.recording, masks, scores, base.source, meta["prompt_frames"],
+                       meta["stops"], base.label)
+
+        return load_npz(path, key, read)
 
 
 class MaskSource(ABC):

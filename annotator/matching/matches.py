@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from annotator.errors import CACHE_ERRORS, warn
-from annotator.io.atomic import atomic_file, write_json
+from annotator.io.atomic import write_json
+from annotator.io.cache import cached_npz
 from annotator.matching import align, match, retrieval
 from annotator.matching.features import FeatureSet
 from annotator.matching.retrieval import RetrievalIndex
@@ -101,23 +101,35 @@ def match_frames(conf: dict, query: FeatureSet, target: FeatureSet, g_query: np.
 
 def main(conf: dict, query: FeatureSet, target: FeatureSet, index: RetrievalIndex, target_name: str,
          image_size: tuple[int, int], out: Path) -> tuple[list[FrameMatch], PairVerifier]:
-    """Match every query frame to ``target`` (reused while the inputs are unchanged)."""
+    """Match every query frame to ``target`` (reused while the inputs are unchanged): the records in
+    ``query_to_<target>.json``, the verified matches in the ``.verified.npz`` beside it (written last, with the key)."""
     path = Path(out) / "matches" / f"query_to_{target_name}.json"
     key = {"conf": conf, "features": [query.key, target.key], "retrieval": index.key}
-    found = _load(path, key)
-    if found is not None:
-        return found[0], PairVerifier(conf["match"], query, target, image_size, found[1])
-    ms, verifier = match_frames(conf, query, target, index.descriptors["query"], index.descriptors[target_name],
-                                image_size)
-    pairs = sorted(verifier.cache)
-    with atomic_file(path.with_suffix(".verified.npz")) as tmp:
-        np.savez(tmp, pairs=np.array(pairs, np.int64).reshape(-1, 2),
-                 sizes=np.array([len(verifier.cache[p].matches) for p in pairs], np.int64),
-                 matches=_compact(np.concatenate([verifier.cache[p].matches for p in pairs]).reshape(-1, 2)),
-                 inliers=np.concatenate([verifier.cache[p].inliers for p in pairs]).astype(bool) if pairs
-                 else np.zeros(0, bool))
-    write_json(path, {"key": key, "matches": [asdict(m) for m in ms]})
-    return ms, verifier
+
+    def load(v) -> tuple[list[FrameMatch], PairVerifier]:
+        d = json.loads(path.read_text())
+        if d.get("key") != key:
+            raise ValueError("the records are not the verified matches' (a run cut off between the two)")
+        ms = [FrameMatch(**{**m, "candidates": {int(k): v for k, v in m["candidates"].items()}}) for m in d["matches"]]
+        bounds = np.concatenate([[0], np.cumsum(v["sizes"])])
+        indices = v["matches"].astype(np.int64)
+        saved = {(int(i), int(j)): match.VerifiedMatches(indices[a:b], v["inliers"][a:b])
+                 for (i, j), a, b in zip(v["pairs"], bounds[:-1], bounds[1:])}
+        return ms, PairVerifier(conf["match"], query, target, image_size, saved)
+
+    def build() -> tuple[tuple[list[FrameMatch], PairVerifier], dict[str, np.ndarray]]:
+        ms, verifier = match_frames(conf, query, target, index.descriptors["query"], index.descriptors[target_name],
+                                    image_size)
+        write_json(path, {"key": key, "matches": [asdict(m) for m in ms]})
+        pairs = sorted(verifier.cache)
+        return (ms, verifier), {
+            "pairs": np.array(pairs, np.int64).reshape(-1, 2),
+            "sizes": np.array([len(verifier.cache[p].matches) for p in pairs], np.int64),
+            "matches": _compact(np.concatenate([verifier.cache[p].matches for p in pairs]).reshape(-1, 2)),
+            "inliers": np.concatenate([verifier.cache[p].inliers for p in pairs]).astype(bool) if pairs
+            else np.zeros(0, bool)}
+
+    return cached_npz(path.with_suffix(".verified.npz"), key, load, build, "match", "matching again")
 
 
 def _compact(indices: np.ndarray) -> np.ndarray:
@@ -125,20 +137,3 @@ def _compact(indices: np.ndarray) -> np.ndarray:
     return indices.astype(np.uint16 if indices.size == 0 or indices.max() < 65535 else np.int32)
 
 
-def _load(path: Path, key: dict) -> tuple[list[FrameMatch], dict] | None:
-    if not path.is_file():
-        return None
-    try:
-        d = json.loads(path.read_text())
-        if d.get("key") != key:
-            return None
-        ms = [FrameMatch(**{**m, "candidates": {int(k): v for k, v in m["candidates"].items()}}) for m in d["matches"]]
-        v = np.load(path.with_suffix(".verified.npz"))
-        bounds = np.concatenate([[0], np.cumsum(v["sizes"])])
-        indices = v["matches"].astype(np.int64)
-        saved = {(int(i), int(j)): match.VerifiedMatches(indices[a:b], v["inliers"][a:b])
-                 for (i, j), a, b in zip(v["pairs"], bounds[:-1], bounds[1:])}
-        return ms, saved
-    except CACHE_ERRORS:
-        warn(f"{path}: corrupt match cache; matching again")
-        return None
