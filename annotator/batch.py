@@ -22,7 +22,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from annotator.errors import CACHE_ERRORS, InputError, Terminated
-from annotator.signals import Deferred, kept_sigterm
+from annotator.signals import COLMAP_QUIET_LOG_LEVEL, Deferred, kept_sigterm
 
 @dataclass
 class Task:
@@ -168,7 +168,7 @@ def finished(folder: Path, key: str) -> dict | None:
 def _label_pair(job, out: str, force: bool) -> dict:
     from pipelines.pair import pipeline
 
-    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("GLOG_minloglevel", str(COLMAP_QUIET_LOG_LEVEL))
     return pipeline.main(job.conf, job.inputs, Path(out), progress=False, force=force).summary
 
 

@@ -25,6 +25,11 @@ def kept_sigterm():
             signal.signal(signal.SIGTERM, previous)
 
 
+# glog's level for COLMAP's log lines unless asked for (--verbose): its ERROR lines too ("Failed to create any sparse
+# model" on a few photographs) are hidden, because every failure it logs reaches the user in the tool's own words
+COLMAP_QUIET_LOG_LEVEL = 3
+
+
 def import_pycolmap():
     """``pycolmap``, imported without giving it SIGTERM (a SIGTERM during a native call is handled when the call
     returns)."""

@@ -241,3 +241,26 @@ def test_discs_are_the_union_of_drawn_circles():
     for (u, v), r in zip(centres, radii):
         cv2.circle(drawn, (int(round(u)), int(round(v))), int(r), 1, -1)
     assert np.array_equal(discs(centres, radii, (120, 160)), drawn.astype(bool))
+
+
+def test_a_failed_reconstruction_is_told_in_the_tools_words_not_colmaps_log(tmp_path, capfd):
+    """Photographs of unrelated noise cannot be reconstructed: the model says why (its reason) and COLMAP's own
+    ERROR line ("Failed to create any sparse model") never reaches the terminal; --verbose shows it."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    recs = {}
+    for name in ("query", "auxiliary"):
+        folder = tmp_path / name
+        folder.mkdir()
+        for i in range(4):
+            noise = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (0, 0), 1.5)
+            cv2.imwrite(str(folder / f"{i:02d}.png"), noise)
+        recs[name] = folder
+    m = chain.main(chain.confs["default"], recs, tmp_path / "work", targets=("auxiliary",), progress=False)
+    capfd.readouterr()
+    model = reconstruct.main(reconstruct.confs["default"], m, tmp_path / "quiet")
+    assert not model.ok and "COLMAP found no initial pair" in model.reason
+    assert "sparse model" not in capfd.readouterr().err
+    reconstruct.main(reconstruct.confs["default"], m, tmp_path / "verbose", verbose=True)
+    assert "Failed to create any sparse model" in capfd.readouterr().err

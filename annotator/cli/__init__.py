@@ -18,6 +18,7 @@ from pathlib import Path
 
 from annotator.errors import InputError, Terminated
 from annotator.io import atomic
+from annotator.signals import COLMAP_QUIET_LOG_LEVEL
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     if not args.verbose:
-        os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's log lines, before pycolmap is imported
+        os.environ.setdefault("GLOG_minloglevel", str(COLMAP_QUIET_LOG_LEVEL))  # before pycolmap is imported
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: atomic.terminate())
     captured = None
     try:

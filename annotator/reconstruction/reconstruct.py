@@ -26,7 +26,7 @@ from annotator.matching.features import FeatureSet
 from annotator.matching.retrieval import RetrievalIndex
 from annotator.reconstruction.model import Model3D, from_pycolmap, load, save
 from annotator.reconstruction.poses import absolute_pose, correspondences
-from annotator.signals import import_pycolmap
+from annotator.signals import COLMAP_QUIET_LOG_LEVEL, import_pycolmap
 
 confs = {"default": {"match": match.confs["mnn-ratio"], "keyframes": 40, "temporal_window": 3, "cross_top_k": 5,
                      "min_pose_inliers": 15, "min_registered": 0.3}}
@@ -56,7 +56,7 @@ def main(conf: dict, m: Inputs, out: Path, intrinsics: PinholeCamera | None = No
            "features": {rec: f.key for rec, f in sorted(m.features.items())}, "retrieval": m.retrieval.key}
 
     def build(tmp: Path) -> None:
-        pycolmap.logging.minloglevel = 0 if verbose else 2
+        pycolmap.logging.minloglevel = 0 if verbose else COLMAP_QUIET_LOG_LEVEL
         _check_space(m, work)
         model = _reconstruct(conf, m, tmp / "run", intrinsics)
         if not model.ok:
