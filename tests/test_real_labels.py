@@ -49,6 +49,24 @@ def test_real_revisits_are_labelled_and_their_masked_frames_scored(tmp_path, cap
     assert result["overall"]["objects"] == 1
 
 
+def test_real_revisits_are_labelled_with_the_segmenter_given(tmp_path, capsys):
+    """``--segmenter`` reaches the real runs (a tiny SAM export's blob masks, not the bundled model's), and a
+    segmenter that is not there is refused before any work."""
+    import tiny_onnx
+
+    name = _obchange_layout(tmp_path / "real")
+    args = ["-q", "eval", "labels", "--real", str(tmp_path / "real"), "--mode", "oracle", "--warp", "homography",
+            "--json"]
+    assert cli(args + ["--segmenter", str(tmp_path / "none"), "--work", str(tmp_path / "refused")]) == 2
+    assert "no such segmenter" in capsys.readouterr().err and not (tmp_path / "refused").exists()
+    runs = {}
+    for segmenter in ("bundled", str(tiny_onnx.sam1(tmp_path / "sam1"))):
+        assert cli(args + ["--segmenter", segmenter, "--work", str(tmp_path / Path(segmenter).name)]) == 0
+        runs[segmenter] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["visits"][0]["object_iou"][name]
+    bundled, tiny = runs.values()
+    assert bundled > 0.7 and abs(tiny - bundled) > 0.05
+
+
 def test_no_change_photo_sets_count_the_query_frames_labelled(tmp_path, capsys):
     scene = tmp_path / "sets" / "scene_0000"
     scene.mkdir(parents=True)

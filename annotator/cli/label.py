@@ -9,16 +9,23 @@ from annotator.cli import options as opt
 from annotator.errors import InputError, warn
 
 
+def _check_segmenter(segmenter: str) -> None:
+    """Before any work: a segmenter other than the bundled one exists and its graphs are a segmenter's (the job
+    loads it only after matching)."""
+    if segmenter == "bundled":
+        return
+    if not Path(segmenter).exists():
+        raise InputError(f"{segmenter}: no such segmenter; pass 'bundled' or your ONNX export's folder or file")
+    from annotator.segment import load_segmenter
+
+    load_segmenter(segmenter)
+
+
 def cmd_pair(args) -> None:
     from pipelines.pair import pipeline
 
     opt.check_output(args.out, [args.ref, args.query, args.aux, args.prompts])
-    if args.segmenter != "bundled" and not Path(args.segmenter).exists():
-        raise InputError(f"{args.segmenter}: no such segmenter; pass 'bundled' or your ONNX export's folder or file")
-    if args.segmenter != "bundled":  # its graphs checked before any work (the job loads it after matching)
-        from annotator.segment import load_segmenter
-
-        load_segmenter(args.segmenter)
+    _check_segmenter(args.segmenter)
     sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
     inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.intrinsics, sampling,
                              proposals=not args.no_proposals)
@@ -50,11 +57,13 @@ def cmd_review(args) -> None:
 def cmd_eval_labels(args) -> None:
     from annotator.eval import labels
 
+    _check_segmenter(args.segmenter)
     if args.no_change is not None:
         from annotator.eval import real_labels
 
         with opt.work_folder(args.work, [args.no_change]) as work:
-            result = real_labels.no_change(args.no_change, work / "no_change", args.warp, progress=not args.quiet)
+            result = real_labels.no_change(args.no_change, work / "no_change", args.warp, not args.quiet,
+                                           args.segmenter)
         for r in result["sets"]:
             print(f"{r['scene']}: {r['frames_with_change']} of {r['frames']} query frames labelled with change")
         print(json.dumps(result))
@@ -65,7 +74,7 @@ def cmd_eval_labels(args) -> None:
         if args.mode == "auto+fix":
             raise InputError("--real: --mode auto or oracle (auto+fix needs the exact objects of generated pairs)")
         with opt.work_folder(args.work, [args.real]) as work:
-            result = real_labels.main(args.real, work / "real", args.mode, args.warp, progress=not args.quiet)
+            result = real_labels.main(args.real, work / "real", args.mode, args.warp, not args.quiet, args.segmenter)
         if not args.json:
             print(real_labels.table(result))
         print(json.dumps(result))
@@ -136,7 +145,8 @@ def add_commands(sub, evaluate, bench) -> None:
     e.add_argument("--changes", type=opt.int_range(0, 200), metavar="LO-HI",
                    help="changed objects per generated pair (0: no-change pairs, for the false alarms)")
     opt.add_warp(e)
-    e.add_argument("--segmenter", default="bundled")
+    e.add_argument("--segmenter", default="bundled",
+                   help="'bundled' or a SAM / SAM2 ONNX export (folder or file); also for --real and --no-change")
     e.add_argument("--data", type=Path, help="label these generated pairs instead of generating")
     e.add_argument("--real", type=Path, metavar="DIR",
                    help="instead: the real room revisits with object masks (DIR/obchange_masks, DIR/obchange; e.g. "

@@ -91,7 +91,8 @@ def score_visit(objects: list[dict], labels_dir: Path) -> dict:
             "object_iou": {objects[g - 1]["object"]: round(v, 3) for g, v in found.items()}}
 
 
-def main(real: Path, work: Path, mode: str = "auto", warp: str = "auto", progress: bool = True) -> dict:
+def main(real: Path, work: Path, mode: str = "auto", warp: str = "auto", progress: bool = True,
+         segmenter: str = "bundled") -> dict:
     from pipelines.pair import pipeline
 
     if mode not in MODES:
@@ -106,7 +107,7 @@ def main(real: Path, work: Path, mode: str = "auto", warp: str = "auto", progres
         out = Path(work) / f"{room}_{scene}"
         prompts_path = out / "prompts.json"
         write_json(prompts_path, dump(oracle_prompts(objects) if mode == "oracle" else Prompts()))
-        inputs = pipeline.Inputs(query, earlier, earlier, prompts_path, proposals=mode == "auto")
+        inputs = pipeline.Inputs(query, earlier, earlier, prompts_path, segmenter, proposals=mode == "auto")
         result = pipeline.main(pipeline.make_conf("default", warp), inputs, out, progress=False)
         row = {"visit": f"{room} {earlier.name} -> {scene}", **score_visit(objects, out / "labels"),
                "proposals": result.summary["proposals"]}
@@ -120,7 +121,8 @@ def main(real: Path, work: Path, mode: str = "auto", warp: str = "auto", progres
     return {"mode": mode, "warp": warp, "visits": rows, "overall": overall}
 
 
-def no_change(sets: Path, work: Path, warp: str = "auto", progress: bool = True) -> dict:
+def no_change(sets: Path, work: Path, warp: str = "auto", progress: bool = True,
+              segmenter: str = "bundled") -> dict:
     """Real no-change photo sets (``sets/<scene>/*.jpg``: one scene photographed from nearby views, nothing
     moved): per set the even-numbered photos as query and the odd ones as reference and auxiliary, no prompts;
     every query frame labelled with change is a false alarm."""
@@ -143,7 +145,7 @@ def no_change(sets: Path, work: Path, warp: str = "auto", progress: bool = True)
             for f in chosen:
                 if not (parts[role] / f.name).exists():
                     shutil.copyfile(f, parts[role] / f.name)
-        inputs = pipeline.Inputs(parts["query"], parts["earlier"], parts["earlier"])
+        inputs = pipeline.Inputs(parts["query"], parts["earlier"], parts["earlier"], segmenter=segmenter)
         result = pipeline.main(pipeline.make_conf("default", warp), inputs, out / "run", progress=False)
         rows.append({"scene": scene.name, "frames": result.summary["frames"],
                      "frames_with_change": result.summary["frames_with_change"],
