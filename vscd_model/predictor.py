@@ -3,10 +3,11 @@
 Owns preprocessing (``transforms``) and keeps the last keyframe pass (reference tokens and
 frames, their prepared prior flow, P_frame, candidate sets) so that other query frames can be
 predicted from their nearest query keyframe's candidates without redoing stage 1. Stages 2-3
-run in chunks of query frames to bound memory. Where the CPU computes bfloat16 in hardware
-(AVX512-BF16 / AMX) the encoder and stages 2-3 run under bfloat16 autocast with channels-last
-convolutions (the decoder is 5× faster than in float32; masks differ from float32's on about one
-pixel in 10⁴); the correlation, fusion weights and residual stay float32 either way. ``precision``
+run in chunks of query frames to bound memory. The convolutions run in the channels-last layout (oneDNN's
+fast one on CPUs: in float32 a 32-keyframe pair 1.2× faster than in NCHW, probabilities within 1e-5 of
+NCHW's). Where the CPU computes bfloat16 in hardware (AVX512-BF16 / AMX) the encoder and stages 2-3 run
+under bfloat16 autocast (the decoder is 5× faster than in float32; masks differ from float32's on about
+one pixel in 10⁴); the correlation, fusion weights and residual stay float32 either way. ``precision``
 "float32" turns it off."""
 
 from __future__ import annotations
@@ -47,8 +48,7 @@ def resolve_precision(precision: str) -> str:
 class VSCDPredictor:
     def __init__(self, model: VSCDNet, chunk: int = 4, precision: str = "auto"):
         self.model, self.chunk, self.precision = model.eval(), chunk, resolve_precision(precision)
-        if self.bfloat16:
-            self.model.to(memory_format=torch.channels_last)  # oneDNN's fast layout for bfloat16 convolutions
+        self.model.to(memory_format=torch.channels_last)  # oneDNN's fast layout, float32 and bfloat16 alike
         self.size = model.encoder.input_size
         self._ref_tokens = self._ref_images = self._prior = self._matching = self._candidates = None
 
