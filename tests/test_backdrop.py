@@ -91,6 +91,33 @@ def test_labels_are_the_changed_objects_of_the_all_objects_state(pair, real):
     assert not {o for o, k in kinds.items() if k == "appeared"} & shown
 
 
+def test_a_new_light_shades_the_query_by_its_surfaces_and_changes_no_label(pair, real, tmp_path):
+    """--relight: the same pair (objects, stretches, labels, reference) with the query lit anew; the floor (z up)
+    brightens or darkens by (1 - s) + 2 s max(0, up . l) for the light drawn; relight 0 hashes as pairs cached
+    before the setting existed, so they stay valid."""
+    meta = json.loads((pair / "meta.json").read_text())
+    conf = dict(meta["conf"], relight=0.8)
+    (relit,) = generate.main(conf, tmp_path / "pairs", pairs=1, seed=2, progress=False)
+    new = json.loads((relit / "meta.json").read_text())
+    assert new["objects"] == meta["objects"]
+    assert all(np.array_equal(a, b) for a, b in zip(_frames(relit, "reference"), _frames(pair, "reference")))
+    before, after = LabelSet.open(pair / "gt"), LabelSet.open(relit / "gt")
+    assert all(np.array_equal(before.mask(f), after.mask(f)) for f in range(len(before.frames)))
+    light = new["recordings"]["query"]["lighting"]
+    s, towards = light["light_strength"], np.array(light["light_direction"])
+    assert 0.4 <= s <= 0.8
+    assert new["recordings"]["auxiliary"]["lighting"]["light_strength"] == pytest.approx(0.3 * s, abs=1e-4)
+    floor_gain = (1 - s) + 2 * s * max(0.0, towards[2])
+    for k, (a, b) in enumerate(zip(_frames(pair, "query"), _frames(relit, "query"))):
+        floor = (cv2.imread(str(pair / "gt" / "instance" / "query" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED) == 1000)
+        floor = cv2.erode(floor.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # off the objects' shading blur
+        dark = floor & (a[..., 0] < 120)  # the checker's dark squares (90): lit by <= 1.8, never clipped
+        assert dark.sum() > 200
+        assert np.median(b[dark][:, 0] / a[dark][:, 0]) == pytest.approx(floor_gain, abs=0.03)
+    assert generate._conf_hash(dict(meta["conf"], relight=0.0), 2, 0) == generate._conf_hash(meta["conf"], 2, 0)
+    assert generate._conf_hash(conf, 2, 0) != generate._conf_hash(meta["conf"], 2, 0)
+
+
 def test_the_sensor_depth_hides_what_is_behind_the_scene():
     """A cut-out 1.2 m ahead, the scene 2 m away but 0.5 m in the left half: it shows only in the right half,
     there exactly where it shows with nothing in front."""
@@ -152,6 +179,7 @@ def test_vscdnet_trains_on_backdrop_pairs_and_no_change_photos(pair, real, tmp_p
 def test_synth_backdrop_options_are_checked(real, tmp_path, capsys):
     for argv, words in ((["--backdrop", str(real / "redkitchen"), "--viewpoint", "0.3"], "viewpoint"),
                         (["--split", "test"], "--backdrop"),
+                        (["--relight", "0.5"], "--backdrop"),
                         (["--backdrop", str(real / "redkitchen"), "--preset", "hard"], "--preset"),
                         (["--backdrop", str(tmp_path)], "7-Scenes")):
         assert cli(["synth", "--out", str(tmp_path / "out"), *argv]) != 0

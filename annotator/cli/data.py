@@ -14,8 +14,9 @@ def synth_conf(args):
     from annotator.synth import generate
 
     backdrop = getattr(args, "backdrop", None)
-    if backdrop is None and (getattr(args, "cutouts", None) or getattr(args, "split", None)):
-        raise InputError("--cutouts and --split go with --backdrop DIR (a real RGB-D sweep)")
+    if backdrop is None and (getattr(args, "cutouts", None) or getattr(args, "split", None)
+                             or getattr(args, "relight", None) is not None):
+        raise InputError("--cutouts, --split and --relight go with --backdrop DIR (a real RGB-D sweep)")
     if backdrop is not None and args.preset not in ("default", "backdrop"):
         raise InputError(f"--preset {args.preset} makes procedural rooms; --backdrop DIR draws on a real sweep: "
                          "give one of them")
@@ -23,7 +24,8 @@ def synth_conf(args):
                               split=getattr(args, "split", None) or "train", frames=args.frames,
                               changes=args.changes, size=args.size, format=args.format, viewpoint=args.viewpoint,
                               lighting_change=args.lighting_change, aux_perturbation=args.aux_perturbation,
-                              noise_std=args.noise, motion_blur=args.motion_blur, jpeg_quality=args.jpeg_quality)
+                              noise_std=args.noise, motion_blur=args.motion_blur, jpeg_quality=args.jpeg_quality,
+                              relight=getattr(args, "relight", None))
 
 
 def cmd_synth(args) -> None:
@@ -111,6 +113,9 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--split", choices=["train", "test"],
                    help="with --backdrop: the sweep's training part, or its held-out part with held-out photos "
                         "(default train)")
+    p.add_argument("--relight", type=opt.PROBABILITY, metavar="0..1",
+                   help="with --backdrop: light the query with a new directional light whose shading follows the "
+                        "depth's surfaces (0.3 of it on the auxiliary): its strength (default 0, the sweep's light)")
     p.add_argument("--export-paper", type=Path, metavar="ROOT", help="also export to the paper's code layout")
     opt.add_force(p)
     p.set_defaults(func=cmd_synth)

@@ -397,6 +397,40 @@ def _relight(rgb: np.ndarray, gain: np.ndarray, gamma: float) -> np.ndarray:
 
 
 @dataclass
+class DirectionalLight:
+    """A light the sweep did not have (``relight``): from a world direction, of a strength in [0, 1]."""
+
+    direction: np.ndarray  # unit, world frame, towards the light
+    strength: float
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, up: np.ndarray, strength: float) -> "DirectionalLight":
+        """From above the horizon (0.2..1 of the way up), any azimuth; ``strength`` x 0.5..1."""
+        side = rng.normal(size=3)
+        side -= (side @ up) * up
+        side /= np.linalg.norm(side) + 1e-12
+        elevation = float(rng.uniform(0.2, 1.0))
+        direction = elevation * up + np.sqrt(1 - elevation ** 2) * side
+        return cls(direction / np.linalg.norm(direction), float(strength * rng.uniform(0.5, 1.0)))
+
+    def shading(self, camera: PinholeCamera, cam_from_world: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """The gain (H, W) the light puts on a frame: (1 - s) + 2 s max(0, n . l) with n the normals of the
+        depth (surfaces facing the light brighten, those turned away darken, the mean stays near 1),
+        smoothed over the sensor's noise; pixels without depth get the frame's mean gain."""
+        valid = (depth > 0).astype(np.float32)  # the depth smoothed over its holes, not into them
+        smooth = cv2.GaussianBlur(depth, (0, 0), 3.0) / np.maximum(cv2.GaussianBlur(valid, (0, 0), 3.0), 1e-3)
+        pts = backproject_depth(camera, cam_from_world, smooth * valid)
+        n = np.cross(np.gradient(pts, axis=1), np.gradient(pts, axis=0))
+        n /= np.linalg.norm(n, axis=-1, keepdims=True) + 1e-12
+        centre = -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
+        n *= np.sign(((centre - pts) * n).sum(-1, keepdims=True))  # facing the camera
+        gain = (1 - self.strength) + 2 * self.strength * np.clip(n @ self.direction, 0, 1)
+        ok = np.isfinite(gain)
+        gain = np.where(ok, gain, gain[ok].mean() if ok.any() else 1.0).astype(np.float32)
+        return cv2.GaussianBlur(gain, (0, 0), 2.0)
+
+
+@dataclass
 class Placer:
     """Finds spots for cut-outs: horizontal surface points of the query stretch's depth where an object of
     the drawn size stands free (some view shows >= 90 % of it) and is seen well by the query (>= 30 % of its
@@ -530,6 +564,10 @@ def generate_pair(conf: dict, seed_sequence: np.random.SeedSequence, out: Path, 
         amount = conf["lighting_change"] * share
         lights[rec] = (1 + amount * rng.uniform(-0.3, 0.3, 3), float(np.exp(amount * rng.uniform(-0.3, 0.3))))
     noise_rng = np.random.default_rng(seed_sequence.spawn(1)[0])
+    new_light = {}  # drawn after every other draw: a pair without relight is the pair it was
+    if conf.get("relight", 0.0) > 0:
+        light = DirectionalLight.draw(rng, up, conf["relight"])
+        new_light = {"query": light, "auxiliary": DirectionalLight(light.direction, 0.3 * light.strength)}
     recordings = {}
     for rec in RECORDINGS:
         shown = [o for o in objects if rec in o.states]
@@ -538,7 +576,9 @@ def generate_pair(conf: dict, seed_sequence: np.random.SeedSequence, out: Path, 
             backdrop, depth = sweep.rgb(i, size), sweep.depth_m(i, size)
             rgb, d, inst = render(shown, camera, sweep.poses[i], backdrop, depth)
             noise = noise_rng.normal(0, conf["noise_std"], rgb.shape) * (inst < 1000)[..., None]  # the drawn objects'
-            noisy = rgb.astype(np.float32) + noise
+            noisy = np.clip(rgb.astype(np.float32) + noise, 0, 255)
+            if rec in new_light:
+                noisy *= new_light[rec].shading(camera, sweep.poses[i], d)[..., None]
             rgb = _relight(np.clip(noisy, 0, 255), *lights[rec])
             if conf["jpeg_quality"]:
                 ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(conf["jpeg_quality"])])
@@ -551,7 +591,10 @@ def generate_pair(conf: dict, seed_sequence: np.random.SeedSequence, out: Path, 
                 labels.add(k, changed_lut[inst_all].astype(np.int32))
         writer.close()
         recordings[rec] = {"path": writer.path.name, "frames": len(stretches.of(rec)), "fps": conf["fps"],
-                           "lighting": {"gain": lights[rec][0].round(4).tolist(), "gamma": round(lights[rec][1], 4)},
+                           "lighting": {"gain": lights[rec][0].round(4).tolist(), "gamma": round(lights[rec][1], 4),
+                                        **({"light_direction": new_light[rec].direction.round(4).tolist(),
+                                            "light_strength": round(new_light[rec].strength, 4)}
+                                           if rec in new_light else {})},
                            "sweep_frames": stretches.of(rec).tolist()}
     labels.close()
     write_json(gt / "cameras.json", {"camera": camera.to_dict(),
