@@ -36,8 +36,17 @@ SPLITS = {  # name: (generator seed, preset)
     "train-backdrop": (5_000_000, "backdrop"),
     "train-backdrop-nochange": (5_100_000, "backdrop"),  # stretches of the sweep far apart in time, nothing moved
     "val-backdrop": (5_200_000, "backdrop"),
+    # the same under a new directional light on the query (its shading follows the depth) and a stronger colour
+    # change: the real lighting changes of the no-change photo sets are local, not one gain for the frame
+    "train-backdrop-relit": (5_300_000, "backdrop"),
+    "train-backdrop-nochange-relit": (5_400_000, "backdrop"),
+    "val-backdrop-nochange-relit": (5_500_000, "backdrop"),  # so the calibration sees false alarms
 }
-SPLIT_SYNTH = {"train-backdrop-nochange": {"changes": [0, 0], "objects": [0, 2]}}
+NO_CHANGE = {"changes": [0, 0], "objects": [0, 2]}
+RELIT = {"relight": 0.8, "lighting_change": 0.6}
+SPLIT_SYNTH = {"train-backdrop-nochange": NO_CHANGE, "train-backdrop-relit": RELIT,
+               "train-backdrop-nochange-relit": {**NO_CHANGE, **RELIT},
+               "val-backdrop-nochange-relit": {**NO_CHANGE, **RELIT}}
 BACKDROP_SWEEP = "redkitchen"  # under the real_train folder
 NOCHANGE_PHOTOS = "hope_nochange"  # REAL/hope_nochange/scene_NNNN/*.jpg: photos of one scene, nothing moved
 NOCHANGE_TRAIN_SCENES = 3  # the first three scenes train; the rest are held out (``evaluate.evaluate_no_change``)

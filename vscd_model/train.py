@@ -64,6 +64,14 @@ confs["bundled-real"] = dict(
            "val-backdrop": 4},
     no_change_scenes=True, mix={"generated": 0.4, "backdrop": 0.35, "no-change": 0.25},
     iters=1000, lr=3e-4, val_every=200, seed=1)
+# bundled-real continued (--init vscd_model/bundled_real): the backdrop pairs also under a new directional light,
+# more no-change samples, and no-change pairs in validation, so the checkpoint and its calibration pay for false
+# alarms (a frame without change scores F1 0 with any mark). Tried, not shipped: bundled_real's model card.
+confs["bundled-real-2"] = dict(
+    confs["bundled-real"],
+    pairs={"train-default": 24, "train-backdrop": 24, "train-backdrop-nochange": 8, "train-backdrop-relit": 8,
+           "train-backdrop-nochange-relit": 8, "val-default": 4, "val-backdrop": 4, "val-backdrop-nochange-relit": 4},
+    mix={"generated": 0.35, "backdrop": 0.35, "no-change": 0.3}, iters=800, lr=2e-4, val_every=200, seed=2)
 confs["smoke-real"] = dict(
     confs["smoke-segmenter"], pairs={"train-default": 1, "train-backdrop": 1, "val-backdrop": 1},
     synth={"frames": [4, 6], "size": [96, 72]}, no_change_scenes=True,
