@@ -3,9 +3,33 @@
 import numpy as np
 import pytest
 
-from annotator.matching import align, chain
+from annotator.matching import align, chain, match
 from annotator.synth import groundtruth
 from annotator.warps import homography as hg
+
+
+@pytest.mark.parametrize("sizes", [(2048, 2048), (700, 1300), (2, 5)])
+def test_descriptor_matches_are_the_mutual_nearest_neighbours_that_pass_the_ratio_test(sizes):
+    """Against the definition written out (NumPy's argmax along either axis; on a tie the first index): the same
+    pairs, for capped square feature counts, uneven ones, tied descriptors and the smallest sets."""
+    rng = np.random.default_rng(1)
+    n0, n1 = sizes
+    d1 = rng.normal(size=(n1, 128)).astype(np.float32)
+    d0 = np.concatenate([d1[: n0 // 2] + 0.2 * rng.normal(size=(n0 // 2, 128)), rng.normal(size=(n0 - n0 // 2, 128))])
+    d0 = d0.astype(np.float32)
+    d0[1] = d0[0]  # two query descriptors alike: they tie for their nearest neighbour
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    conf = match.confs["mnn-ratio"]
+    sim = d0 @ d1.T
+    nn01, nn10 = sim.argmax(1), sim.argmax(0)
+    order = np.sort(sim, 1)
+    dist = np.sqrt(np.maximum(2 - 2 * order[:, ::-1][:, :2], 0))
+    keep = [i for i in range(n0) if nn10[nn01[i]] == i and dist[i, 0] < conf["ratio"] * max(dist[i, 1], 1e-9)]
+    got = match.match_descriptors(conf, d0, d1)
+    np.testing.assert_array_equal(got, np.array([[i, nn01[i]] for i in keep], np.int64).reshape(-1, 2))
+    if n0 > 10:
+        assert len(got) > n0 // 4 and 1 not in got[:, 0]  # the later of the tied pair is never mutual
 
 
 def test_homography_is_recovered_from_noisy_matches_with_outliers():
