@@ -59,6 +59,8 @@ REAL = dict(BUNDLED, fine_tune="all", iters=1500, lr=6e-4, val_every=250, seed=1
             real={"share": 0.6, "davis_every": 4, "min_area": 400, "fit_large": 0.7})
 # its second stage (``--init`` the shipped ``bundled-real`` weights): more real crops, a lower rate, new samples
 REAL_SECOND = dict(REAL, iters=1800, lr=4e-4, seed=12, real=dict(REAL["real"], share=0.7))
+# the capacity lever on the same mix: the larger architecture trained from scratch (no base model of its size exists)
+REAL_LARGE = dict(REAL, fine_tune=None, arch=LARGE, iters=2400, lr=2e-3, val_every=300, seed=13)
 
 confs = {  # the trials' figures are in the model card
     "bundled": BUNDLED,
@@ -69,6 +71,7 @@ confs = {  # the trials' figures are in the model card
     "bundled-large": dict(BUNDLED, arch=LARGE),
     "bundled-real": REAL,
     "bundled-real-2": REAL_SECOND,
+    "bundled-real-large": REAL_LARGE,
     "smoke": {"train_pairs": 2, "hard_pairs": 0, "val_pairs": 1, "frames_per_recording": 3,
               "iters": 4, "batch": 2, "prompts": 2, "crop": 256, "lr": 1e-3, "weight_decay": 1e-4,
               "val_every": 2, "seed": 0, "threads": 2, "distractors": 0.5, "interactive": True,
