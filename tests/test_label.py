@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -13,7 +14,7 @@ from annotator.io.atomic import write_json
 from annotator.io.labels import LabelSet
 from annotator.io.pairs import read_meta
 from annotator.label import coco, prompts
-from annotator.label.union import agreeing_warps, confs as union_confs, consensus, pick_sources
+from annotator.label.union import PackedMask, agreeing_warps, confs as union_confs, consensus, pick_sources
 from annotator.warps.auto import ObjectWarp
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
@@ -125,12 +126,22 @@ def test_coco_rle_round_trips_non_square_masks():
     assert np.array_equal(coco.decode(code), mask)  # shape and orientation kept (RLE is column-major)
 
 
-def _logged_labels(rrd: Path) -> dict[int, np.ndarray]:
+def test_a_packed_mask_is_the_mask_at_one_bit_a_pixel():
+    rng = np.random.default_rng(0)
+    for shape in [(7, 13), (480, 640), (1, 1), (3, 0)]:
+        mask = rng.random(shape) < 0.3
+        packed = PackedMask.of(mask)
+        assert packed.bits.nbytes == -(-mask.size // 8)
+        unpacked = packed.unpack()
+        assert unpacked.dtype == bool and np.array_equal(unpacked, mask)
+
+
+def _logged_labels(rrd: Path, entity: str = "/query/label") -> dict[int, np.ndarray]:
     from rerun.chunk import RrdReader
 
     out = {}
     for chunk in RrdReader(rrd).stream():
-        if chunk.entity_path != "/query/label":
+        if chunk.entity_path != entity:
             continue
         batch = chunk.to_record_batch()
         for frame, buf, fmt in zip(batch.column("frame").to_pylist(), batch.column("SegmentationImage:buffer"),
@@ -186,7 +197,20 @@ def test_annotate_pair_end_to_end_on_the_example(tmp_path, capsys):
                    "/metrics/per_frame/auxiliary_match_confidence", "/metrics/per_frame/flags",
                    "/metrics/per_frame/label_area", "/metrics/inliers/auxiliary"):
         assert entity in entities
-    assert any(e.startswith("/query/warped/") for e in entities)
+    warps = {}  # (frame, object) -> the warps of a disappeared object the review logged, before the vote
+    for entity in sorted(e for e in entities if e.startswith("/query/warped/")):
+        oid = int(entity.split("/")[3])
+        for f, image in _logged_labels(out / "review.rrd", entity).items():
+            warps.setdefault((f, oid), []).append(image)
+    assert warps
+    for (f, oid), images in warps.items():  # the label holds the strict majority of exactly these warps
+        assert all(set(np.unique(image).tolist()) <= {0, oid} for image in images)
+        majority = np.sum([image > 0 for image in images], axis=0) * 2 > len(images)
+        label = labels.instances(f)
+        if label.shape != majority.shape:
+            label = cv2.resize(label, majority.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        taken = (label != 0) & (label != oid)  # an object earlier in the tracks' order keeps its pixels
+        assert np.array_equal(majority & ~taken, label == oid)
 
     edited = prompts.dump(oracle)
     changed = edited["objects"][0]

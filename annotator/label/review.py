@@ -168,7 +168,7 @@ def _log(stream, matched, model, tracks, records: list[dict], proposals: dict | 
             stream.log("query/candidates/clicks", _clicks_at(candidates.get(rec["frame"], [])))
         for oid, obj in rec["objects"].items():
             for k, mask in enumerate(obj.get("warped", [])):
-                warped = rr.SegmentationImage(mask.astype(np.uint8) * oid, opacity=0.3)
+                warped = rr.SegmentationImage(mask.unpack().astype(np.uint8) * oid, opacity=0.3)
                 stream.log(f"query/warped/{oid}/{k}", warped)
         for target, target_image in zip(targets, target_images):
             fm = matched.matches[target][q]
