@@ -14,7 +14,7 @@ from annotator.io.atomic import write_json
 from annotator.io.labels import LabelSet
 from annotator.io.pairs import read_meta
 from annotator.label import coco, prompts
-from annotator.label.union import PackedMask, agreeing_warps, confs as union_confs, consensus, pick_sources
+from annotator.label.union import agreeing_warps, confs as union_confs, consensus, pick_sources
 from annotator.warps.auto import ObjectWarp
 
 EXAMPLE = Path(__file__).parent.parent / "examples" / "pair_0000"
@@ -126,29 +126,25 @@ def test_coco_rle_round_trips_non_square_masks():
     assert np.array_equal(coco.decode(code), mask)  # shape and orientation kept (RLE is column-major)
 
 
-def test_a_packed_mask_is_the_mask_at_one_bit_a_pixel():
-    rng = np.random.default_rng(0)
-    for shape in [(7, 13), (480, 640), (1, 1), (3, 0)]:
-        mask = rng.random(shape) < 0.3
-        packed = PackedMask.of(mask)
-        assert packed.bits.nbytes == -(-mask.size // 8)
-        unpacked = packed.unpack()
-        assert unpacked.dtype == bool and np.array_equal(unpacked, mask)
-
-
-def _logged_labels(rrd: Path, entity: str = "/query/label") -> dict[int, np.ndarray]:
+def _logged_images(rrd: Path, wanted) -> dict[str, dict[int, np.ndarray]]:
+    """Entity -> frame -> the segmentation image logged there, for the entities ``wanted(path)`` holds (one read)."""
     from rerun.chunk import RrdReader
 
     out = {}
     for chunk in RrdReader(rrd).stream():
-        if chunk.entity_path != entity:
+        if not wanted(chunk.entity_path):
             continue
         batch = chunk.to_record_batch()
         for frame, buf, fmt in zip(batch.column("frame").to_pylist(), batch.column("SegmentationImage:buffer"),
                                    batch.column("SegmentationImage:format").to_pylist()):
             w, h = fmt[0]["width"], fmt[0]["height"]
-            out[frame] = np.asarray(buf[0].values.to_numpy(zero_copy_only=False)).reshape(h, w)
+            out.setdefault(chunk.entity_path, {})[frame] = \
+                np.asarray(buf[0].values.to_numpy(zero_copy_only=False)).reshape(h, w)
     return out
+
+
+def _logged_labels(rrd: Path) -> dict[int, np.ndarray]:
+    return _logged_images(rrd, lambda entity: entity == "/query/label").get("/query/label", {})
 
 
 def _entities(rrd: Path) -> set[str]:
@@ -198,9 +194,9 @@ def test_annotate_pair_end_to_end_on_the_example(tmp_path, capsys):
                    "/metrics/per_frame/label_area", "/metrics/inliers/auxiliary"):
         assert entity in entities
     warps = {}  # (frame, object) -> the warps of a disappeared object the review logged, before the vote
-    for entity in sorted(e for e in entities if e.startswith("/query/warped/")):
+    for entity, logged in _logged_images(out / "review.rrd", lambda e: e.startswith("/query/warped/")).items():
         oid = int(entity.split("/")[3])
-        for f, image in _logged_labels(out / "review.rrd", entity).items():
+        for f, image in logged.items():
             warps.setdefault((f, oid), []).append(image)
     assert warps
     for (f, oid), images in warps.items():  # the label holds the strict majority of exactly these warps

@@ -34,6 +34,7 @@ from annotator.boxes import box_of
 from annotator.errors import InputError
 from annotator.io import USER_CACHE
 from annotator.io.atomic import atomic_file
+from annotator.label import coco
 from annotator.threads import thread_map
 
 APPEARED, DISAPPEARED = (40, 200, 90), (230, 60, 60)
@@ -168,7 +169,7 @@ def _log(stream, matched, model, tracks, records: list[dict], proposals: dict | 
             stream.log("query/candidates/clicks", _clicks_at(candidates.get(rec["frame"], [])))
         for oid, obj in rec["objects"].items():
             for k, mask in enumerate(obj.get("warped", [])):
-                warped = rr.SegmentationImage(mask.unpack().astype(np.uint8) * oid, opacity=0.3)
+                warped = rr.SegmentationImage(coco.decode(mask).astype(np.uint8) * oid, opacity=0.3)
                 stream.log(f"query/warped/{oid}/{k}", warped)
         for target, target_image in zip(targets, target_images):
             fm = matched.matches[target][q]

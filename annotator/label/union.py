@@ -61,22 +61,6 @@ class Inputs:
     extra: dict = field(default_factory=dict)  # more top-level keys for labels.json
 
 
-@dataclass(frozen=True)
-class PackedMask:
-    """A boolean mask at one bit a pixel. The records of a whole recording hold every disappeared object's warps
-    until the review logs them: as bool arrays they were most of ``annotate pair``'s peak memory."""
-
-    bits: np.ndarray
-    shape: tuple[int, int]
-
-    @classmethod
-    def of(cls, mask: np.ndarray) -> "PackedMask":
-        return cls(np.packbits(mask, axis=None), mask.shape)
-
-    def unpack(self) -> np.ndarray:
-        return np.unpackbits(self.bits, count=self.shape[0] * self.shape[1]).reshape(self.shape).astype(bool)
-
-
 def touches_border(mask: np.ndarray) -> bool:
     return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
 
@@ -154,8 +138,10 @@ class _Disappeared:
         if track.single_view:
             flags.append(SINGLE_VIEW)
         confidence = frame_match.confidence * (agreement if len(warped) > 1 else 0.5) * score
+        # the warps as COCO-RLE: the records of a whole recording hold them until the review logs them, and as bool
+        # arrays they were most of annotate pair's late peak memory
         return mask, {"sources": rows, "agreement": round(agreement, 3), "confidence": round(confidence, 3),
-                      "flags": flags, "warped": [PackedMask.of(w) for w in warped]}
+                      "flags": flags, "warped": [coco.encode(w) for w in warped]}
 
 
 def _usable(w: ObjectWarp | None) -> bool:
@@ -188,7 +174,7 @@ def agreeing_warps(conf: dict, chosen: list[ObjectWarp], every: list[dict[str, O
 
 
 def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Path, list[dict]]:
-    """Write ``out/labels`` and return one record per query frame (with the warped masks, packed, for review)."""
+    """Write ``out/labels`` and return one record per query frame (with the warped masks as COCO-RLE, for review)."""
     if conf["warp"] not in WARPS:
         raise ValueError(f"warp must be one of {WARPS}")
     m = inputs.matched
