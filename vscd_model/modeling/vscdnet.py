@@ -133,8 +133,9 @@ class VSCDNet(nn.Module):
         qi = torch.tensor([i for i, cand in enumerate(candidates) for _ in cand], device=tokens_query.device)
         si = torch.tensor([s for cand in candidates for s in cand], device=tokens_query.device)
         eq, er = tokens_query[qi], tokens_ref[si]
-        if self.match_proj is not None:
-            mq, mr = self.match_proj(tokens_query)[qi], self.match_proj(tokens_ref)[si]
+        if self.match_proj is not None:  # projected once per frame used (the predictor passes every reference frame)
+            used, inverse = torch.unique(si, return_inverse=True)
+            mq, mr = self.match_proj(tokens_query)[qi], self.match_proj(tokens_ref[used])[inverse]
         else:
             mq, mr = eq, er
         prior_px = prior_tokens = start = None
