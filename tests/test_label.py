@@ -14,6 +14,7 @@ from annotator.io.atomic import write_json
 from annotator.io.labels import LabelSet
 from annotator.io.pairs import read_meta
 from annotator.label import coco, prompts
+from annotator.label.tracks import BoxedMasks, ObjectTrack
 from annotator.label.union import agreeing_warps, confs as union_confs, consensus, pick_sources
 from annotator.warps.auto import ObjectWarp
 
@@ -126,6 +127,34 @@ def test_coco_rle_round_trips_non_square_masks():
     assert np.array_equal(coco.decode(code), mask)  # shape and orientation kept (RLE is column-major)
 
 
+def test_a_label_comes_back_from_its_coco_instances():
+    ids = np.zeros((30, 50), np.uint8)
+    ids[2:9, 40:50] = 3  # at the right border
+    ids[10:30, 0:20] = 7  # at the bottom-left corner
+    ids[12:14, 30:31] = 9  # one column
+    objects = coco.instances(ids)
+    assert sorted(objects) == [3, 7, 9] and objects[3]["bbox"] == [40, 2, 10, 7] and objects[9]["area"] == 2
+    assert np.array_equal(coco.ids_of(objects, (50, 30)), ids)
+    assert coco.ids_of(coco.instances(np.zeros((30, 50), np.uint8)), (50, 30)).shape == (30, 50)
+
+
+def test_a_track_gives_back_each_mask_it_was_given_and_keeps_only_its_box():
+    rng = np.random.default_rng(1)
+    masks = {0: np.zeros((48, 64), bool), 1: np.ones((48, 64), bool), 2: np.zeros((48, 64), bool)}
+    masks[2][40:48, 3:9] = rng.random((8, 6)) > 0.3  # a ragged blob at the bottom border
+    masks[2][40, 3] = masks[2][47, 8] = True  # its box's corners
+    track = ObjectTrack(1, "appeared", "query", dict(masks))
+    assert isinstance(track.masks, BoxedMasks) and sorted(track.masks) == [0, 1, 2] and 3 not in track.masks
+    for f, mask in masks.items():
+        back = track.masks[f]
+        assert back.dtype == bool and np.array_equal(back, mask)
+    track.masks[2][:] = True  # a copy: the track is not changed through it
+    assert np.array_equal(track.masks[2], masks[2])
+    assert track.masks._parts[2][3].size == 8 * 6 and track.masks._parts[0][3].size == 0
+    del track.masks[1]
+    assert sorted(track.masks) == [0, 2]
+
+
 def _logged_images(rrd: Path, wanted) -> dict[str, dict[int, np.ndarray]]:
     """Entity -> frame -> the segmentation image logged there, for the entities ``wanted(path)`` holds (one read)."""
     from rerun.chunk import RrdReader
@@ -140,6 +169,23 @@ def _logged_images(rrd: Path, wanted) -> dict[str, dict[int, np.ndarray]]:
             w, h = fmt[0]["width"], fmt[0]["height"]
             out.setdefault(chunk.entity_path, {})[frame] = \
                 np.asarray(buf[0].values.to_numpy(zero_copy_only=False)).reshape(h, w)
+    return out
+
+
+def _logged_outlines(rrd: Path, wanted, shape: tuple[int, int]) -> dict[str, dict[int, np.ndarray]]:
+    """Entity -> frame -> the mask the outlines logged there give back (LineStrips2D through its border pixels'
+    centres, holes' borders too, filled together as OpenCV does)."""
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(rrd).stream():
+        if not wanted(chunk.entity_path):
+            continue
+        batch = chunk.to_record_batch()
+        for frame, strips in zip(batch.column("frame").to_pylist(), batch.column("LineStrips2D:strips").to_pylist()):
+            region = np.zeros(shape, np.uint8)
+            polygons = [np.round(np.array(s)[:-1] - 0.5).astype(np.int32)[:, None] for s in strips]
+            out.setdefault(chunk.entity_path, {})[frame] = cv2.drawContours(region, polygons, -1, 1, cv2.FILLED) > 0
     return out
 
 
@@ -193,15 +239,16 @@ def test_annotate_pair_end_to_end_on_the_example(tmp_path, capsys):
                    "/metrics/per_frame/auxiliary_match_confidence", "/metrics/per_frame/flags",
                    "/metrics/per_frame/label_area", "/metrics/inliers/auxiliary"):
         assert entity in entities
-    warps = {}  # (frame, object) -> the warps of a disappeared object the review logged, before the vote
-    for entity, logged in _logged_images(out / "review.rrd", lambda e: e.startswith("/query/warped/")).items():
+    warps = {}  # (frame, object) -> the warps of a disappeared object the review outlined, before the vote
+    shape = next(iter(logged.values())).shape
+    for entity, regions in _logged_outlines(out / "review.rrd", lambda e: e.startswith("/query/warped/"),
+                                            shape).items():
         oid = int(entity.split("/")[3])
-        for f, image in logged.items():
-            warps.setdefault((f, oid), []).append(image)
+        for f, region in regions.items():
+            warps.setdefault((f, oid), []).append(region)
     assert warps
-    for (f, oid), images in warps.items():  # the label holds the strict majority of exactly these warps
-        assert all(set(np.unique(image).tolist()) <= {0, oid} for image in images)
-        majority = np.sum([image > 0 for image in images], axis=0) * 2 > len(images)
+    for (f, oid), regions in warps.items():  # the label holds the strict majority of exactly these warps
+        majority = np.sum(regions, axis=0) * 2 > len(regions)
         label = labels.instances(f)
         if label.shape != majority.shape:
             label = cv2.resize(label, majority.shape[::-1], interpolation=cv2.INTER_NEAREST)

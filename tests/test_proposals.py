@@ -75,9 +75,9 @@ def _maps_and_frames() -> tuple[ChangeMaps, FrameSet]:
 def _track(oid: int, masks: dict[int, slice]) -> ObjectTrack:
     track = ObjectTrack(oid, "appeared", "query")
     for w, cols in masks.items():
-        track.masks[w] = np.zeros((50, 100), bool)
-        track.masks[w][10:40, cols] = True
-        track.scores[w] = 0.9
+        mask = np.zeros((50, 100), bool)
+        mask[10:40, cols] = True
+        track.masks[w], track.scores[w] = mask, 0.9
     return track
 
 

@@ -2,8 +2,8 @@
 
     query/image, query/label       the query frame and its label (appeared green, disappeared red;
                                    class 0 transparent), query/boxes: each object's box and id
-    query/warped/<id>              a disappeared object's warped mask from every source, before
-                                   the majority vote (query/warped/<id>/<k>)
+    query/warped/<id>              the outline of a disappeared object's warped mask from every
+                                   source, before the majority vote (query/warped/<id>/<k>)
     query/candidates, proposals    the automatic proposals: on their query keyframes their boxes
                                    (confirmed and rejected), the clicks that prompted those whose
                                    box held a part of the object (…/clicks), and a table of every
@@ -58,6 +58,18 @@ def _boxes(ids: np.ndarray):
     boxes = [box_of(ids == oid) for oid in classes]
     return rr.Boxes2D(array=np.array(boxes, np.float32).reshape(-1, 4), array_format=rr.Box2DFormat.XYXY,
                       class_ids=classes, labels=[str(c) for c in classes])
+
+
+def _outlines(mask: np.ndarray, oid: int):
+    """A mask's outlines, its holes' too (closed strips through its border pixels' centres; filled together,
+    OpenCV's borders give the mask back exactly), in its object's colour: a few hundred bytes where the mask as
+    an image is 300 KB a frame, and where the warps of a disappeared object from several sources disagree, each
+    one's edge shows."""
+    import rerun as rr
+
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+    strips = [np.concatenate([c[:, 0], c[:1, 0]]).astype(np.float32) + 0.5 for c in contours]
+    return rr.LineStrips2D(strips, class_ids=[oid] * len(strips), radii=rr.Radius.ui_points(1.5))
 
 
 def _blueprint(targets: list[str], has_3d: bool, has_proposals: bool = False):
@@ -158,7 +170,7 @@ def _log(stream, matched, model, tracks, records: list[dict], proposals: dict | 
 
     for (q, rec), (query_image, *target_images) in zip(enumerate(records), thread_map(images, range(len(records)))):
         stream.set_time("frame", sequence=rec["frame"])
-        ids = rec["ids"]
+        ids = coco.ids_of(rec["instances"], query.source_size)
         if ids.shape[::-1] != tuple(query.size):  # logged at the working resolution, like the frames
             ids = cv2.resize(ids, tuple(query.size), interpolation=cv2.INTER_NEAREST)
         stream.log("query/image", query_image)
@@ -169,8 +181,7 @@ def _log(stream, matched, model, tracks, records: list[dict], proposals: dict | 
             stream.log("query/candidates/clicks", _clicks_at(candidates.get(rec["frame"], [])))
         for oid, obj in rec["objects"].items():
             for k, mask in enumerate(obj.get("warped", [])):
-                warped = rr.SegmentationImage(coco.decode(mask).astype(np.uint8) * oid, opacity=0.3)
-                stream.log(f"query/warped/{oid}/{k}", warped)
+                stream.log(f"query/warped/{oid}/{k}", _outlines(coco.decode(mask), oid))
         for target, target_image in zip(targets, target_images):
             fm = matched.matches[target][q]
             frames = matched.frames[target]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from abc import ABC, abstractmethod
+from collections.abc import Iterable, Iterator, Mapping, MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,12 +21,47 @@ from annotator.ingest import FrameSet
 from annotator.io.cache import load_npz, save_npz
 
 
+class BoxedMasks(MutableMapping[int, np.ndarray]):
+    """Frame -> (H, W) bool mask, each kept as the part inside its box and given back whole: a track holds a
+    mask for every frame its object is on, and whole frames would make the job's memory grow with the
+    recording's length (a 640x480 mask is 300 KB, its box a small part of it on most frames)."""
+
+    def __init__(self, masks: Mapping[int, np.ndarray] | Iterable[tuple[int, np.ndarray]] = ()):
+        self._parts: dict[int, tuple[tuple[int, int], int, int, np.ndarray]] = {}
+        self.update(masks)
+
+    def __setitem__(self, frame: int, mask: np.ndarray) -> None:
+        mask = np.asarray(mask, bool)
+        rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+        y0, y1 = (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
+        x0, x1 = (int(cols[0]), int(cols[-1]) + 1) if len(cols) else (0, 0)
+        self._parts[int(frame)] = (mask.shape, y0, x0, mask[y0:y1, x0:x1].copy())
+
+    def __getitem__(self, frame: int) -> np.ndarray:
+        shape, y0, x0, part = self._parts[frame]
+        mask = np.zeros(shape, bool)
+        mask[y0:y0 + part.shape[0], x0:x0 + part.shape[1]] = part
+        return mask
+
+    def __delitem__(self, frame: int) -> None:
+        del self._parts[frame]
+
+    def __contains__(self, frame: object) -> bool:
+        return frame in self._parts
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._parts)
+
+    def __len__(self) -> int:
+        return len(self._parts)
+
+
 @dataclass
 class ObjectTrack:
     id: int
     kind: str  # "appeared" | "disappeared"
     recording: str  # where the masks are: "query", "auxiliary" or "reference"
-    masks: dict[int, np.ndarray] = field(default_factory=dict)  # working frame -> (H, W) bool
+    masks: MutableMapping[int, np.ndarray] = field(default_factory=BoxedMasks)  # working frame -> (H, W) bool
     scores: dict[int, float] = field(default_factory=dict)  # working frame -> predicted IoU (1 = exact)
     source: str = ""  # "ground truth", "prompt", ...
     prompt_frames: list[int] = field(default_factory=list)  # working frames a person prompted
@@ -33,6 +69,10 @@ class ObjectTrack:
     label: str = ""
     unmarked: set[int] = field(default_factory=set)  # proposals: frames where VSCDNet does not mark the mask
     single_view: bool = False  # a proposal seen on one view only, where no other view shows its place
+
+    def __post_init__(self):
+        if not isinstance(self.masks, BoxedMasks):
+            self.masks = BoxedMasks(self.masks)
 
     def record(self) -> dict:
         """What labels.json says of the object."""
@@ -61,7 +101,8 @@ class ObjectTrack:
         def read(d) -> "ObjectTrack":
             shape = tuple(int(v) for v in d["shape"])
             n = shape[0] * shape[1]
-            masks = {int(f): np.unpackbits(b)[:n].reshape(shape).astype(bool) for f, b in zip(d["frames"], d["bits"])}
+            masks = BoxedMasks((int(f), np.unpackbits(b)[:n].reshape(shape).astype(bool))  # one whole at a time
+                               for f, b in zip(d["frames"], d["bits"]))
             meta = json.loads(str(d["meta"]))
             scores = {int(f): float(s) for f, s in zip(d["frames"], d["scores"])}
             return cls(base.id, base.kind, base.recording, masks, scores, base.source, meta["prompt_frames"],

@@ -174,7 +174,8 @@ def agreeing_warps(conf: dict, chosen: list[ObjectWarp], every: list[dict[str, O
 
 
 def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Path, list[dict]]:
-    """Write ``out/labels`` and return one record per query frame (with the warped masks as COCO-RLE, for review)."""
+    """Write ``out/labels`` and return one record per query frame, for the review: its objects (``instances``) and
+    the disappeared objects' warps, as COCO-RLE (a whole recording's frames are held until the review logs them)."""
     if conf["warp"] not in WARPS:
         raise ValueError(f"warp must be one of {WARPS}")
     m = inputs.matched
@@ -226,7 +227,7 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
             rec["flags"] += [f for f in o["flags"] if f not in rec["flags"]]
         if ids.shape[::-1] != tuple(query.source_size):
             ids = cv2.resize(ids, tuple(query.source_size), interpolation=cv2.INTER_NEAREST)
-        rec["ids"] = ids
+        rec["ids"], rec["instances"] = ids, coco.instances(ids)  # the ids only until written: a frame's 300 KB
         return rec
 
     records = []
@@ -235,9 +236,9 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
         for rec in thread_map(label, range(len(query))):  # frames on threads, written in order
             details = {"flags": rec["flags"], "details": {str(k): {kk: vv for kk, vv in v.items() if kk != "warped"}
                                                           for k, v in rec["objects"].items()}}
-            writer.add(rec["frame"], rec["ids"], details=details)
+            writer.add(rec["frame"], rec.pop("ids"), details=details)
             records.append(rec)
         writer.close()
-        coco.write(tmp / "coco.json", [(r["frame"], r["ids"]) for r in records],
+        coco.write(tmp / "coco.json", [(r["frame"], r["instances"]) for r in records], query.source_size,
                    {t.id: t.kind for t in inputs.tracks})
     return Path(out) / "labels", records

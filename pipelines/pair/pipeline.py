@@ -192,7 +192,7 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
     rrd = review.write(out / "review.rrd", matched, model, tracks, records, extra["proposals"], views)
     lap("review")
     summary = {"objects": len(tracks), "frames": len(records),
-               "frames_with_change": sum(bool(r["ids"].any()) for r in records),
+               "frames_with_change": sum(bool(r["instances"]) for r in records),
                "frames_flagged": sum(bool(r["flags"]) for r in records), "labels": str(labels),
                "coco": str(labels / "coco.json"), "review": str(rrd),
                "reconstruction": reconstruct.summary(model, frames) if model is not None else None,
