@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 BAND = 3  # px on either side of the mask's boundary that the cut may move
-ITERATIONS = 3
+ITERATIONS = 1  # as good as 3 on the validation frames (model card) at half the cost
 CONTEXT = 0.3  # the window the colour models see: the mask's box grown by this share of its size (+8 px)
 CLICK_RADIUS = 2  # px around a click held as sure object / background
 MAX_WINDOW_PX = 320 * 320  # a larger window is cut at a smaller scale: GrabCut's cost grows with the window
