@@ -57,7 +57,7 @@ def test_visual_hull_of_a_box_projects_close_to_its_true_silhouette():
     conf = colmap.confs["default"]
     hull_views = [("auxiliary", f, None, _cube_mask(T)) for f, T in views["auxiliary"].items()]
     model.object_points = lambda rec, f, kp, mask: np.arange(len(points))  # every point is on the object
-    mask, why = colmap.hull_mask(conf, model, hull_views, 0)
+    mask, why = colmap.hull_mask(model, colmap.carve_hull(conf, model, hull_views), 0)
     truth = _cube_mask(views["query"][0])
     assert mask is not None and "5 views" in why
     assert iou(mask, truth) > 0.85
@@ -92,7 +92,7 @@ def test_auto_falls_back_to_homography_when_the_model_failed():
     mask[100:140, 150:200] = True
     failed = Model3D(False, "only 20% of the keyframes registered")
     out = auto.object_warps(colmap.confs["default"], kp_t, kp_q, matches, 0, mask, 0, (320, 240), failed, "auxiliary",
-                            [])
+                            colmap.carve_hull(colmap.confs["default"], failed, []))
     assert not out["colmap-plane"].reliable and "20%" in out["colmap-plane"].reason
     assert out["auto"].reliable and out["auto"].reason.startswith("homography-local")
     shifted = np.roll(np.roll(mask, 6, 1), -4, 0)
@@ -264,3 +264,24 @@ def test_a_failed_reconstruction_is_told_in_the_tools_words_not_colmaps_log(tmp_
     assert "sparse model" not in capfd.readouterr().err
     reconstruct.main(reconstruct.confs["default"], m, tmp_path / "verbose", verbose=True)
     assert "Failed to create any sparse model" in capfd.readouterr().err
+
+
+def test_a_disappeared_objects_hull_is_carved_once_for_all_its_query_frames(tmp_path, monkeypatch):
+    """Union carves each disappeared object's hull on first use and projects that one into every query frame and
+    source (the carve does not depend on them): the bundled example with its prompts, warp colmap."""
+    from pathlib import Path
+
+    from pipelines.pair import pipeline
+
+    example = Path(__file__).parent.parent / "examples" / "pair_0000"
+    carved, projected = [], []
+    carve, project_hull = colmap.carve_hull, colmap.hull_mask
+    monkeypatch.setattr(colmap, "carve_hull", lambda *a: carved.append(carve(*a)) or carved[-1])
+    monkeypatch.setattr(colmap, "hull_mask", lambda model, hull, q: projected.append(hull) or
+                        project_hull(model, hull, q))
+    inputs = pipeline.Inputs.for_generated_pair(example, prompts=example / "prompts.json", proposals=False)
+    result = pipeline.main(pipeline.make_conf("default", "colmap"), inputs, tmp_path / "run", progress=False)
+    disappeared = [o for o in result.summary["per_object"].values() if o["kind"] == "disappeared"]
+    assert disappeared and 0 < len(carved) <= len(disappeared)
+    assert any(h is not None for h, _ in carved)
+    assert len(projected) > 5 * len(carved) and all(any(h is c for c in carved) for h in projected)

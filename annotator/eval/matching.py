@@ -52,7 +52,7 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
         inst_t = inst[target]
         kps_t = matched.features[target]
         ious = {mode: {"planar": [], "non_planar": []} for mode in MODES}
-        views_of: dict[int, list] = {}
+        hull_of: dict[int, tuple] = {}
         for frame_match in matches:
             if frame_match.flagged:
                 continue
@@ -64,16 +64,15 @@ def evaluate_pair(pair: Path, work: Path, progress: bool = False) -> dict:
                 src = next((j for j in frame_match.neighbourhood if (inst_t[j] == oid).sum() >= MIN_PIXELS), None)
                 if src is None:
                     continue
-                if oid not in views_of:  # hull views: its masks in the recordings (not the query) that hold it
-                    views_of[oid] = [(r, j, matched.features[r].keypoints(j), maps[j] == oid)
-                                     for r, maps in inst.items() for j in range(len(maps))
-                                     if model.registered(r, j) and (maps[j] == oid).sum() >= MIN_PIXELS]
-                views = views_of[oid]
+                if oid not in hull_of:  # carved from its masks in the recordings (not the query) that hold it
+                    hull_of[oid] = colmap.carve_hull(colmap.confs["default"], model, [
+                        (r, j, matched.features[r].keypoints(j), maps[j] == oid) for r, maps in inst.items()
+                        for j in range(len(maps)) if model.registered(r, j) and (maps[j] == oid).sum() >= MIN_PIXELS])
                 verified = matched.verifiers[target](frame_match.query, src)
                 warps = auto.object_warps(colmap.confs["default"], kps_t.keypoints(src),
                                           matched.features["query"].keypoints(frame_match.query),
                                           verified.matches[:, ::-1], src, inst_t[src] == oid, frame_match.query, size,
-                                          model, target, views)
+                                          model, target, hull_of[oid])
                 kind = "planar" if shape[oid] == "flat" else "non_planar"
                 for mode, w in warps.items():
                     ious[mode][kind].append(iou(w.mask, q_mask) if w.mask is not None else 0.0)

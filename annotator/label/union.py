@@ -18,6 +18,7 @@ resolution) and returns the per-frame records the review logs.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,11 +100,20 @@ class _Disappeared:
         m = inputs.matched
         self.features, self.query_features = m.features[track.recording], m.features["query"]
         self.size = m.frames["query"].size
-        model = inputs.model if conf["warp"] != "homography" else None
-        self.model = model
-        self.views = [(track.recording, j, self.features.keypoints(j), mask) for j, mask in sorted(track.masks.items())
-                      if model is not None and model.registered(track.recording, j)
-                      and mask.sum() >= conf["min_pixels"]]
+        self.model = inputs.model if conf["warp"] != "homography" else None
+        self._hull, self._hull_lock = None, threading.Lock()
+
+    def hull(self) -> tuple:
+        """The object's visual hull (``colmap.carve_hull``), carved on first use from its masks in the registered
+        frames: the same for every query frame."""
+        with self._hull_lock:  # union labels frames on threads: carve once
+            if self._hull is None:
+                track, model = self.track, self.model
+                views = [(track.recording, j, self.features.keypoints(j), mask)
+                         for j, mask in sorted(track.masks.items())
+                         if model.registered(track.recording, j) and mask.sum() >= self.conf["min_pixels"]]
+                self._hull = colmap.carve_hull(self.conf["colmap"], model, views)
+            return self._hull
 
     def into(self, q: int, frame_match) -> tuple[np.ndarray | None, dict]:
         conf, track = self.conf, self.track
@@ -115,7 +125,8 @@ class _Disappeared:
             verified = self.inputs.matched.verifiers[track.recording](q, j)
             every.append(auto.object_warps(conf["colmap"], self.features.keypoints(j),
                                            self.query_features.keypoints(q), verified.matches[:, ::-1], j,
-                                           track.masks[j], q, self.size, self.model, track.recording, self.views))
+                                           track.masks[j], q, self.size, self.model, track.recording,
+                                           self.hull() if self.model is not None else (None, "")))
         chosen = agreeing_warps(conf, [_pick(w, conf["warp"]) for w in every], every)
         warped, rows = [], []
         for j, w in zip(sources, chosen):

@@ -37,15 +37,15 @@ def _from_warp(w: Warp, t_mask: np.ndarray, size) -> ObjectWarp:
 
 def object_warps(conf: dict, target_kp, query_kp, matches: np.ndarray, t_frame: int, t_mask: np.ndarray,
                  q_frame: int, size, model: Model3D | None, target: str,
-                 views: list[tuple[str, int, np.ndarray, np.ndarray]]) -> dict[str, ObjectWarp]:
-    """``matches``: (target keypoint, query keypoint) index pairs of the two frames; ``views``:
-    [(recording, frame, keypoints, mask)] of the object in other frames, for the hull."""
+                 hull: tuple[colmap.Hull | None, str]) -> dict[str, ObjectWarp]:
+    """``matches``: (target keypoint, query keypoint) index pairs of the two frames; ``hull``: the object's
+    ``colmap.carve_hull`` (used with a ``model``)."""
     out = {"homography-global": _from_warp(global_warp(target_kp, query_kp, matches, size), t_mask, size),
            "homography-local": _from_warp(local_warp(target_kp, query_kp, matches, t_mask, size), t_mask, size)}
     if model is not None:
         out["colmap-plane"] = _from_warp(colmap.plane_warp(conf, model, target, t_frame, target_kp, t_mask, q_frame),
                                          t_mask, size)
-        mask, why = colmap.hull_mask(conf, model, views, q_frame)
+        mask, why = colmap.hull_mask(model, hull, q_frame)
         out["colmap-hull"] = ObjectWarp("colmap-hull", mask, mask is not None, why)
         ids = model.object_points(target, t_frame, target_kp, t_mask) if model.ok else np.zeros(0, int)
         angle = viewing_angle(model, ids, target, t_frame, q_frame)

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -52,13 +54,22 @@ def plane_warp(conf: dict, model: Model3D, target: str, t_frame: int, t_keypoint
     return Warp(mode, H / H[2, 2], len(ids), True, f"plane through {len(ids)} points{support}")
 
 
-def hull_mask(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray, np.ndarray]],
-              q_frame: int) -> tuple[np.ndarray | None, str]:
+@dataclass
+class Hull:
+    """An object's visual hull: the centres of the voxels its masks left, the grid's step, and how it was carved."""
+
+    voxels: np.ndarray  # (N, 3) world points
+    step: float
+    reason: str
+
+
+def carve_hull(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray, np.ndarray]]
+               ) -> tuple[Hull | None, str]:
     """Visual hull of an object carved from its masks in registered ``views`` [(recording, frame,
-    keypoints, mask)] — from every recording that holds it, for wide baselines — projected into
-    query frame ``q_frame``: (mask or None, reason)."""
-    if not (model.ok and model.registered("query", q_frame)):
-        return None, model.reason if not model.ok else "query frame not registered"
+    keypoints, mask)] — from every recording that holds it, for wide baselines: (hull or None, reason). It does
+    not depend on the query frame, so an object's hull is carved once and projected into each (``hull_mask``)."""
+    if not model.ok:
+        return None, model.reason
     views = [v for v in views if model.registered(v[0], v[1])]
     if len(views) > conf["hull_frames"]:
         views = [views[k] for k in keyframe_indices(len(views), conf["hull_frames"])]
@@ -83,16 +94,24 @@ def hull_mask(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray
         ok = np.zeros(len(voxels), bool)
         ok[inside] = mk[y[inside], x[inside]]
         keep &= ok | ~inside  # a view that does not see the voxel cannot carve it
-    keep_pts = voxels[keep]
-    if len(keep_pts) == 0:
+    if not keep.any():
         return None, "the masks carve the hull away (inconsistent masks or poses)"
-    uv, z = project(model.camera, model.poses["query"][q_frame], keep_pts)
-    voxel = float(np.max((hi - lo) / (g - 1)))
-    front = z > 0.01
-    radii = np.maximum(np.ceil(0.6 * model.camera.fx * voxel / z[front]).astype(int), 1)
-    out = discs(uv[front], radii, (model.camera.height, model.camera.width))
     recs = sorted({v[0] for v in views})
-    return out, f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"
+    return Hull(voxels[keep], float(np.max((hi - lo) / (g - 1))),
+                f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"), ""
+
+
+def hull_mask(model: Model3D, hull: tuple[Hull | None, str], q_frame: int) -> tuple[np.ndarray | None, str]:
+    """A ``carve_hull`` result projected into query frame ``q_frame``: (mask or None, reason)."""
+    if not (model.ok and model.registered("query", q_frame)):
+        return None, model.reason if not model.ok else "query frame not registered"
+    carved, why = hull
+    if carved is None:
+        return None, why
+    uv, z = project(model.camera, model.poses["query"][q_frame], carved.voxels)
+    front = z > 0.01
+    radii = np.maximum(np.ceil(0.6 * model.camera.fx * carved.step / z[front]).astype(int), 1)
+    return discs(uv[front], radii, (model.camera.height, model.camera.width)), carved.reason
 
 
 DILATE_MAX_RADIUS = 32  # larger discs are drawn one by one: a dilation's cost grows with its radius
