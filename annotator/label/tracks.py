@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from annotator.boxes import box_of
 from annotator.ingest import FrameSet
 from annotator.io.cache import load_npz, save_npz
 
@@ -32,9 +33,7 @@ class BoxedMasks(MutableMapping[int, np.ndarray]):
 
     def __setitem__(self, frame: int, mask: np.ndarray) -> None:
         mask = np.asarray(mask, bool)
-        rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-        y0, y1 = (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
-        x0, x1 = (int(cols[0]), int(cols[-1]) + 1) if len(cols) else (0, 0)
+        x0, y0, x1, y1 = (int(v) for v in box_of(mask) or (0, 0, 0, 0))
         self._parts[int(frame)] = (mask.shape, y0, x0, mask[y0:y1, x0:x1].copy())
 
     def __getitem__(self, frame: int) -> np.ndarray:
