@@ -56,18 +56,18 @@ def plane_warp(conf: dict, model: Model3D, target: str, t_frame: int, t_keypoint
 
 @dataclass
 class Hull:
-    """An object's visual hull: the centres of the voxels its masks left, the grid's step, and how it was carved."""
+    """An object's visual hull: the centres of the voxels its masks left, and the grid's step."""
 
     voxels: np.ndarray  # (N, 3) world points
     step: float
-    reason: str
 
 
 def carve_hull(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarray, np.ndarray]]
                ) -> tuple[Hull | None, str]:
     """Visual hull of an object carved from its masks in registered ``views`` [(recording, frame,
-    keypoints, mask)] — from every recording that holds it, for wide baselines: (hull or None, reason). It does
-    not depend on the query frame, so an object's hull is carved once and projected into each (``hull_mask``)."""
+    keypoints, mask)] — from every recording that holds it, for wide baselines: (hull or None, how it was carved
+    or why not). It does not depend on the query frame, so an object's hull is carved once and projected into
+    each (``hull_mask``)."""
     if not model.ok:
         return None, model.reason
     views = [v for v in views if model.registered(v[0], v[1])]
@@ -97,8 +97,8 @@ def carve_hull(conf: dict, model: Model3D, views: list[tuple[str, int, np.ndarra
     if not keep.any():
         return None, "the masks carve the hull away (inconsistent masks or poses)"
     recs = sorted({v[0] for v in views})
-    return Hull(voxels[keep], float(np.max((hi - lo) / (g - 1))),
-                f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})"), ""
+    return (Hull(voxels[keep], float(np.max((hi - lo) / (g - 1)))),
+            f"hull of {int(keep.sum())} voxels from {len(views)} views ({', '.join(recs)})")
 
 
 def hull_mask(model: Model3D, hull: tuple[Hull | None, str], q_frame: int) -> tuple[np.ndarray | None, str]:
@@ -111,7 +111,7 @@ def hull_mask(model: Model3D, hull: tuple[Hull | None, str], q_frame: int) -> tu
     uv, z = project(model.camera, model.poses["query"][q_frame], carved.voxels)
     front = z > 0.01
     radii = np.maximum(np.ceil(0.6 * model.camera.fx * carved.step / z[front]).astype(int), 1)
-    return discs(uv[front], radii, (model.camera.height, model.camera.width)), carved.reason
+    return discs(uv[front], radii, (model.camera.height, model.camera.width)), why
 
 
 DILATE_MAX_RADIUS = 32  # larger discs are drawn one by one: a dilation's cost grows with its radius
