@@ -155,23 +155,6 @@ def test_a_track_gives_back_each_mask_it_was_given_and_keeps_only_its_box():
     assert sorted(track.masks) == [0, 2]
 
 
-def _logged_images(rrd: Path, wanted) -> dict[str, dict[int, np.ndarray]]:
-    """Entity -> frame -> the segmentation image logged there, for the entities ``wanted(path)`` holds (one read)."""
-    from rerun.chunk import RrdReader
-
-    out = {}
-    for chunk in RrdReader(rrd).stream():
-        if not wanted(chunk.entity_path):
-            continue
-        batch = chunk.to_record_batch()
-        for frame, buf, fmt in zip(batch.column("frame").to_pylist(), batch.column("SegmentationImage:buffer"),
-                                   batch.column("SegmentationImage:format").to_pylist()):
-            w, h = fmt[0]["width"], fmt[0]["height"]
-            out.setdefault(chunk.entity_path, {})[frame] = \
-                np.asarray(buf[0].values.to_numpy(zero_copy_only=False)).reshape(h, w)
-    return out
-
-
 def _logged_outlines(rrd: Path, wanted, shape: tuple[int, int]) -> dict[str, dict[int, np.ndarray]]:
     """Entity -> frame -> the mask the outlines logged there give back (LineStrips2D through its border pixels'
     centres, holes' borders too, filled together as OpenCV does)."""
@@ -190,7 +173,18 @@ def _logged_outlines(rrd: Path, wanted, shape: tuple[int, int]) -> dict[str, dic
 
 
 def _logged_labels(rrd: Path) -> dict[int, np.ndarray]:
-    return _logged_images(rrd, lambda entity: entity == "/query/label").get("/query/label", {})
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path != "/query/label":
+            continue
+        batch = chunk.to_record_batch()
+        for frame, buf, fmt in zip(batch.column("frame").to_pylist(), batch.column("SegmentationImage:buffer"),
+                                   batch.column("SegmentationImage:format").to_pylist()):
+            w, h = fmt[0]["width"], fmt[0]["height"]
+            out[frame] = np.asarray(buf[0].values.to_numpy(zero_copy_only=False)).reshape(h, w)
+    return out
 
 
 def _entities(rrd: Path) -> set[str]:
