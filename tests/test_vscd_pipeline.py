@@ -2,6 +2,7 @@
 --model`, the image baseline, and the held-out check of `annotate eval model`."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -248,6 +249,28 @@ def test_training_continues_from_a_model_with_the_same_settings(smoke_model, tmp
                                               "heads": {}})
     with pytest.raises(InputError, match="model settings differ"):
         train.main(other, tmp_path / "bad", tmp_path / "cache", progress=False, init=folder)
+
+
+def test_heads_continue_over_the_bundled_segmenters_encoder_when_the_conf_says_so(tmp_path):
+    import shutil
+
+    from annotator.segment.onnx_models import BUNDLED_DIR
+    from vscd_model.modeling.segmenter_encoder import make_resizable
+
+    conf = train.confs["smoke-segmenter"]
+    train.main(conf, tmp_path / "start", tmp_path / "cache", progress=False)
+    base = Path(__file__).parents[1] / "vscd_model" / "bundled" / "encoder.onnx"  # another encoder, same kind
+    shutil.copyfile(base, tmp_path / "start" / "encoder.onnx")
+    make_resizable(BUNDLED_DIR / "encoder.onnx", tmp_path / "segmenter.onnx")
+    for encoder_from, expected in ((None, base), ("segmenter", tmp_path / "segmenter.onnx")):
+        out = tmp_path / f"continued-{encoder_from}"
+        train.main(dict(conf, iters=2, lr=0.0, encoder_from=encoder_from), out, tmp_path / "cache",
+                   progress=False, init=tmp_path / "start")  # learning rate 0: the heads stay the initial ones
+        assert (out / "encoder.onnx").read_bytes() == expected.read_bytes()
+        start, continued = load_model(tmp_path / "start")[0].state_dict(), load_model(out)[0].state_dict()
+        assert all(torch.equal(start[k], continued[k]) for k in start if not k.endswith("num_batches_tracked")
+                   and "running" not in k)
+    assert base.read_bytes() != (tmp_path / "segmenter.onnx").read_bytes()
 
 
 def test_exact_token_flow_carries_reference_pixels_onto_the_query(video_pair, tmp_path):

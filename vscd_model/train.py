@@ -72,6 +72,9 @@ confs["bundled-real-2"] = dict(
     pairs={"train-default": 24, "train-backdrop": 24, "train-backdrop-nochange": 8, "train-backdrop-relit": 8,
            "train-backdrop-nochange-relit": 8, "val-default": 4, "val-backdrop": 4, "val-backdrop-nochange-relit": 4},
     mix={"generated": 0.35, "backdrop": 0.35, "no-change": 0.3}, iters=800, lr=2e-4, val_every=200, seed=2)
+# bundled-real's heads continued on the same mix over the segmenter's real-trained encoder (issue 31's weights, frozen)
+# instead of the base encoder it kept, so the features compared across frames have seen real objects.
+confs["bundled-real-3"] = dict(confs["bundled-real"], encoder_from="segmenter", iters=800, seed=3)
 confs["smoke-real"] = dict(
     confs["smoke-segmenter"], pairs={"train-default": 1, "train-backdrop": 1, "val-backdrop": 1},
     synth={"frames": [4, 6], "size": [96, 72]}, no_change_scenes=True,
@@ -204,7 +207,8 @@ def check_real(conf: dict, real: Path | None) -> None:
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None,
          real: Path | None = None) -> dict:
     """Train (or, from ``init``'s weights and with its frozen encoder, continue training) and write the model
-    folder; ``real`` is the real data folder the conf's real sources come from."""
+    folder; ``real`` is the real data folder the conf's real sources come from. A conf with ``encoder_from:
+    segmenter`` continues ``init``'s heads over the bundled segmenter's encoder instead of ``init``'s."""
     check_real(conf, real)
     seed_everything(conf["seed"], conf["threads"])
     out_dir = Path(out_dir)
@@ -216,8 +220,9 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         if previous["model"] != conf["model"]:
             raise InputError(f"{init}: its model settings differ from conf; continue training with the same conf")
     if spec["name"] == "segmenter":  # the frozen encoder ships in the model folder; continued, it is init's
-        source = Path(init) / spec["onnx"] if init is not None else SEGMENTER_DIR / "encoder.onnx"
-        if init is None:
+        fresh = init is None or conf.get("encoder_from") == "segmenter"  # or the bundled segmenter's, made anew
+        source = SEGMENTER_DIR / "encoder.onnx" if fresh else Path(init) / spec["onnx"]
+        if fresh:
             make_resizable(source, out_dir / spec["onnx"])
         elif source.resolve() != (out_dir / spec["onnx"]).resolve():
             shutil.copyfile(source, out_dir / spec["onnx"])
