@@ -37,10 +37,15 @@ def fit(params: Iterable[torch.nn.Parameter], conf: dict, step: Callable[[], tup
         progress: bool = True) -> FitResult:
     """``conf["iters"]`` steps of ``step()`` → (loss, figures for the progress bar); every
     ``conf["val_every"]`` steps ``validate(step)`` → (score, history record); the state
-    ``snapshot()`` returns is kept whenever the score is the best so far."""
+    ``snapshot()`` returns is kept whenever the score is the best so far. ``params``: parameters, or
+    parameter groups (``{"params": [...], "lr": peak}``; without "lr", ``conf["lr"]``)."""
     params = list(params)
-    opt = torch.optim.AdamW(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf["lr"], total_steps=conf["iters"], pct_start=0.05)
+    groups = params if params and isinstance(params[0], dict) else [{"params": params}]
+    groups = [dict(g, lr=g.get("lr", conf["lr"])) for g in groups]
+    params = [p for g in groups for p in g["params"]]
+    opt = torch.optim.AdamW(groups, lr=conf["lr"], weight_decay=conf["weight_decay"])
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, [g["lr"] for g in groups], total_steps=conf["iters"],
+                                                pct_start=0.05)
     result = FitResult()
     bar = tqdm(range(1, conf["iters"] + 1), desc=desc, disable=not progress)
     for it in bar:

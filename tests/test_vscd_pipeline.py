@@ -273,6 +273,47 @@ def test_heads_continue_over_the_bundled_segmenters_encoder_when_the_conf_says_s
     assert base.read_bytes() != (tmp_path / "segmenter.onnx").read_bytes()
 
 
+def test_a_tuned_segmenter_encoder_writes_what_it_learned_into_its_onnx_file(tmp_path):
+    from annotator.segment.onnx_models import BUNDLED_DIR
+    from vscd_model.modeling.segmenter_encoder import SegmenterEncoder, TunedSegmenterEncoder, make_resizable
+
+    make_resizable(BUNDLED_DIR / "encoder.onnx", tmp_path / "enc.onnx")
+    frozen = SegmenterEncoder(tmp_path / "enc.onnx", input_size=64, scale=2)
+    tuned = TunedSegmenterEncoder(frozen)
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        assert torch.allclose(tuned(x), frozen(x), atol=1e-4)  # the same encoder before it learns
+        for conv in tuned.graph.convs[::3]:  # as if it had learned
+            conv.weight.mul_(1.2)
+        learned = tuned(x)
+    assert (learned - frozen(x)).abs().max() > 0.1
+    tuned.save(tmp_path / "tuned.onnx")
+    assert torch.allclose(SegmenterEncoder(tmp_path / "tuned.onnx", input_size=64, scale=2)(x), learned, atol=1e-4)
+
+
+def test_vscdnet_trains_its_segmenter_encoder_and_ships_it_as_onnx(tmp_path):
+    import onnx
+    from onnx import numpy_helper
+
+    from annotator.segment.onnx_models import BUNDLED_DIR
+    from vscd_model.modeling.segmenter_encoder import make_resizable
+
+    conf = dict(train.confs["smoke-segmenter"], train_encoder=1.0)
+    info = train.main(conf, tmp_path / "model", tmp_path / "cache", progress=False)
+    assert info["train"]["train_encoder"] == 1.0
+    assert not list((tmp_path / "cache" / "packed").glob("*/ref_tokens_*.npy"))  # no tokens cached: they change
+    make_resizable(BUNDLED_DIR / "encoder.onnx", tmp_path / "start.onnx")
+    start, trained = ({t.name: numpy_helper.to_array(t) for t in onnx.load(str(f)).graph.initializer}
+                      for f in (tmp_path / "start.onnx", tmp_path / "model" / "encoder.onnx"))
+    assert start.keys() == trained.keys() and any(not np.array_equal(start[k], trained[k]) for k in start)
+    model, _ = load_model(tmp_path / "model")  # weights.pt holds the heads; the encoder is the ONNX file, frozen
+    assert model.encoder.frozen and not any(k.startswith("encoder.") for k in torch.load(
+        tmp_path / "model" / "weights.pt", weights_only=True))
+    with pytest.raises(InputError, match="train_encoder"):
+        train.main(dict(train.confs["smoke"], train_encoder=1.0), tmp_path / "bad", tmp_path / "cache",
+                   progress=False)
+
+
 def test_exact_token_flow_carries_reference_pixels_onto_the_query(video_pair, tmp_path):
     from annotator.synth.groundtruth import overlap_matrix
     from vscd_model.modeling.correspondence import warp

@@ -30,7 +30,7 @@ from annotator.training import bce_dice, fit, seed_everything
 from vscd_model import data, transforms
 from annotator.synth import backdrop
 from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
-from vscd_model.modeling.segmenter_encoder import make_resizable
+from vscd_model.modeling.segmenter_encoder import TunedSegmenterEncoder, make_resizable
 from vscd_model.postprocess import MIN_AREAS, THRESHOLDS, best_setting, binarize, frame_f1
 from vscd_model.prior_flow import FlowPrior
 
@@ -75,6 +75,9 @@ confs["bundled-real-2"] = dict(
 # bundled-real's heads continued on the same mix over the segmenter's real-trained encoder (issue 31's weights, frozen)
 # instead of the base encoder it kept, so the features compared across frames have seen real objects.
 confs["bundled-real-3"] = dict(confs["bundled-real"], encoder_from="segmenter", iters=800, seed=3)
+# bundled-real continued on the same mix with its encoder learning too (at 0.3 of the heads' rate): the frames reach
+# the encoder flipped and photometrically changed, as they cannot when its tokens are cached.
+confs["bundled-real-tuned"] = dict(confs["bundled-real"], train_encoder=0.3, iters=800, lr=2e-4, seed=4)
 confs["smoke-real"] = dict(
     confs["smoke-segmenter"], pairs={"train-default": 1, "train-backdrop": 1, "val-backdrop": 1},
     synth={"frames": [4, 6], "size": [96, 72]}, no_change_scenes=True,
@@ -210,10 +213,12 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     folder; ``real`` is the real data folder the conf's real sources come from. A conf with ``encoder_from:
     segmenter`` continues ``init``'s heads over the bundled segmenter's encoder instead of ``init``'s."""
     check_real(conf, real)
+    spec = conf["model"]["encoder"]
+    if conf.get("train_encoder") and spec["name"] != "segmenter":
+        raise InputError(f"train_encoder trains the segmenter's encoder; this conf's encoder is {spec['name']!r}")
     seed_everything(conf["seed"], conf["threads"])
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    spec = conf["model"]["encoder"]
     start = previous = None
     if init is not None:
         start, previous = load_model(init)
@@ -229,6 +234,8 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     model = build_model(conf["model"], root=out_dir)
     if start is not None:
         model.load_state_dict(trainable_state(start), strict=False)
+    if conf.get("train_encoder"):  # the segmenter's encoder learns too, at this share of the heads' rate
+        model.encoder = TunedSegmenterEncoder(model.encoder)
     encoder, key = None, ""
     if model.encoder.frozen:  # tokens computed once per frame and cached with the packed pairs
         encoder = model.encoder
@@ -278,12 +285,20 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
                          "val_flow_epe": v["flow_epe"]}
 
     t1 = time.perf_counter()
-    result = fit([p for p in model.parameters() if p.requires_grad], conf, step, validate_at,
+    heads = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("encoder.")]
+    groups = [{"params": heads}]
+    if not model.encoder.frozen:
+        encoder_lr = conf["lr"] * conf.get("train_encoder", 1.0)
+        groups.append({"params": [p for p in model.encoder.parameters() if p.requires_grad], "lr": encoder_lr})
+    result = fit(groups, conf, step, validate_at,
                  lambda: copy.deepcopy(trainable_state(model)), "train VSCDNet", progress)
     best, best_state, history = result.best, result.best_state, result.history
     train_s = time.perf_counter() - t1
     model.load_state_dict(best_state, strict=False)  # calibrate the chosen checkpoint on validation
     calibration = validate(model, val, conf["val_keyframes"])
+    if isinstance(model.encoder, TunedSegmenterEncoder):  # shipped as the ONNX file, frozen again
+        model.encoder.save(out_dir / spec["onnx"])
+        best_state = {k: v for k, v in best_state.items() if not k.startswith("encoder.")}
     info = {
         "model": conf["model"], "keyframes": conf["val_keyframes"],
         "threshold": calibration["threshold"], "min_area": calibration["min_area"],
@@ -295,7 +310,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         **({"no_change_photos": [str(Path(s).name) for s in data.no_change_scenes(real, "train")]}
            if conf.get("no_change_scenes") else {}),
         "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight",
-                                       "flow_weight", "seed", "mix") if k in conf},
+                                       "flow_weight", "seed", "mix", "train_encoder") if k in conf},
         "best_val_f1": round(best, 4), "history": history,
         "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
         "parameters": sum(p.numel() for p in model.parameters()),

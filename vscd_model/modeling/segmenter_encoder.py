@@ -58,10 +58,13 @@ class ConvGraph(nn.Module):
         if other or len(graph.input) != 1 or len(graph.output) != 1:
             raise ValueError(f"not a Conv/Relu/Add graph with one input and output (has {other or 'several inputs'})")
         weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in graph.initializer}
+        source = {name: name for name in weights}  # a weight's name -> the initializer holding it
         self.input, self.output, self.steps, convs = graph.input[0].name, graph.output[0].name, [], []
+        self.initializers: list[tuple[str, str | None]] = []  # per convolution: its weight's and bias's initializers
         for node in graph.node:
             if node.op_type == "Identity" and node.input[0] in weights:  # an alias of a weight
                 weights[node.output[0]] = weights[node.input[0]]
+                source[node.output[0]] = source[node.input[0]]
             elif node.op_type == "Conv":
                 a = {x.name: list(x.ints) if x.ints else x.s.decode() if x.s else x.i for x in node.attribute}
                 pads = a.get("pads", [0, 0, 0, 0])
@@ -75,6 +78,8 @@ class ConvGraph(nn.Module):
                 if conv.bias is not None:
                     conv.bias.data.copy_(weights[node.input[2]])
                 self.steps.append((len(convs), [node.input[0]], node.output[0]))
+                self.initializers.append((source[node.input[1]], source[node.input[2]] if conv.bias is not None
+                                          else None))
                 convs.append(conv)
             else:
                 self.steps.append((node.op_type, list(node.input), node.output[0]))
@@ -87,6 +92,45 @@ class ConvGraph(nn.Module):
             values[output] = (self.convs[op](args[0]) if isinstance(op, int) else torch.relu(args[0]) if op == "Relu"
                               else args[0] + args[1] if op == "Add" else args[0])
         return values[self.output]
+
+
+class TunedSegmenterEncoder(nn.Module):
+    """A :class:`SegmenterEncoder` trained with the heads (``annotate train model`` with a conf's
+    ``train_encoder``): its graph as torch convolutions that learn, the frames upsampled as the ONNX encoder
+    upsamples them; ``save`` writes the learned weights back into the ONNX file, which is what a model folder
+    ships and runs (the tuned encoder is then frozen again)."""
+
+    frozen = False
+
+    def __init__(self, encoder: SegmenterEncoder):
+        super().__init__()
+        import onnx
+
+        self.onnx_path, self.input_size, self.scale = encoder.onnx_path, encoder.input_size, encoder.scale
+        self.stride, self.embed_dim = encoder.stride, encoder.embed_dim
+        self.graph = ConvGraph(onnx.load(str(encoder.onnx_path))).requires_grad_(True)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        size = self.input_size * self.scale
+        return self.graph(F.interpolate(images.float(), size=(size, size), mode="bilinear", align_corners=False))
+
+    def save(self, out: Path) -> None:
+        """The ONNX encoder this was built from, with the learned weights in its initializers, written to ``out``."""
+        import onnx
+        from onnx import numpy_helper
+
+        model = onnx.load(str(self.onnx_path))
+        learned = {}
+        for conv, (weight, bias) in zip(self.graph.convs, self.graph.initializers):
+            learned[weight] = conv.weight
+            if bias is not None:
+                learned[bias] = conv.bias
+        for tensor in model.graph.initializer:
+            if tensor.name in learned:
+                value = learned[tensor.name].detach().numpy().astype(numpy_helper.to_array(tensor).dtype)
+                tensor.CopyFrom(numpy_helper.from_array(value, tensor.name))
+        with atomic_file(out) as tmp:
+            onnx.save(model, str(tmp))
 
 
 # bilinear ×2 upsampling (align_corners=False, edges clamped) in 1-D: the 4 upsampled pixels under a
