@@ -192,6 +192,14 @@ def test_a_missing_model_is_reported_before_generating(tmp_path, capsys):
     assert not (tmp_path / "work" / "pairs").exists() and time.perf_counter() - t0 < 30
 
 
+def test_a_missing_proposals_model_is_reported_before_any_work(tiny_pair, tmp_path, capsys):
+    for argv in (["pair", "--query", str(tiny_pair / "query.mp4"), "--aux", str(tiny_pair / "auxiliary.mp4"),
+                  "--out", str(tmp_path / "out")], ["eval", "labels", "--pairs", "1", "--work", str(tmp_path / "out")]):
+        assert cli(["-q", *argv, "--proposals-model", str(tmp_path / "nowhere")]) == 2
+        _one_line_error(capsys, "nowhere", "not a VSCDNet model folder")
+        assert not (tmp_path / "out").exists()
+
+
 # 5. environment faults -------------------------------------------------------------------------
 
 def test_environment_faults_are_one_line_errors(tiny_pair, tmp_path, capsys, monkeypatch):

@@ -435,6 +435,17 @@ def test_change_maps_are_cached_on_the_recordings_and_the_model(tmp_path, monkey
         change_maps.main(confs["vscdnet"], dict(recordings, query=recordings["auxiliary"]), tmp_path, progress=False)
 
 
+def test_the_proposals_run_the_vscdnet_the_command_names(tmp_path):
+    out = tmp_path / "run"
+    assert cli(["-q", "pair", *RUN, "--proposals-model", "bundled-real", "--keyframes", "3", "--out", str(out)]) == 0
+    assert _labels(out)["proposals"]["model"] == "bundled-real"
+    saved = np.load(out / "work" / "proposals" / "change_maps.npz")
+    recordings = {r: EXAMPLE / f"{r}.mp4" for r in ("reference", "query", "auxiliary")}
+    for model, same in (("bundled-real", True), ("bundled", False)):
+        maps = change_maps.main(dict(confs["vscdnet"], model=model), recordings, tmp_path / model, progress=False)
+        assert np.array_equal(saved["probs_appeared"], maps.probs["appeared"]) == same
+
+
 def _labels(out: Path) -> dict:
     return json.loads((out / "labels" / "labels.json").read_text())
 

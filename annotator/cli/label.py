@@ -21,16 +21,24 @@ def _check_segmenter(segmenter: str) -> None:
     load_segmenter(segmenter)
 
 
+def _check_proposals_model(model: str) -> None:
+    """Before any work: the VSCDNet the proposals run is a model folder (a shipped name or a path)."""
+    from vscd_model.build import require_model_folder
+
+    require_model_folder(model)
+
+
 def cmd_pair(args) -> None:
     from pipelines.pair import pipeline
 
     opt.check_output(args.out, [args.ref, args.query, args.aux, args.prompts])
     _check_segmenter(args.segmenter)
+    _check_proposals_model(args.proposals_model)
     sampling = {"stride": args.stride} if args.stride else {"keyframes": args.keyframes} if args.keyframes else None
     inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.intrinsics, sampling,
                              proposals=not args.no_proposals)
     conf = pipeline.make_conf("default", args.warp, restrict_masks=not args.unrestricted_masks,
-                              refine_masks=not args.unrefined_masks)
+                              refine_masks=not args.unrefined_masks, proposals_model=args.proposals_model)
     result = pipeline.main(conf, inputs, args.out, progress=not args.quiet, force=args.force,
                            verbose=args.verbose)
     print(pipeline.table(result.summary))
@@ -58,12 +66,13 @@ def cmd_eval_labels(args) -> None:
     from annotator.eval import labels
 
     _check_segmenter(args.segmenter)
+    _check_proposals_model(args.proposals_model)
     if args.no_change is not None:
         from annotator.eval import real_labels
 
         with opt.work_folder(args.work, [args.no_change]) as work:
             result = real_labels.no_change(args.no_change, work / "no_change", args.warp, not args.quiet,
-                                           args.segmenter)
+                                           args.segmenter, args.proposals_model)
         for r in result["sets"]:
             print(f"{r['scene']}: {r['frames_with_change']} of {r['frames']} query frames labelled with change")
         print(json.dumps(result))
@@ -74,14 +83,16 @@ def cmd_eval_labels(args) -> None:
         if args.mode == "auto+fix":
             raise InputError("--real: --mode auto or oracle (auto+fix needs the exact objects of generated pairs)")
         with opt.work_folder(args.work, [args.real]) as work:
-            result = real_labels.main(args.real, work / "real", args.mode, args.warp, not args.quiet, args.segmenter)
+            result = real_labels.main(args.real, work / "real", args.mode, args.warp, not args.quiet, args.segmenter,
+                                      args.proposals_model)
         if not args.json:
             print(real_labels.table(result))
         print(json.dumps(result))
         return
     with opt.work_folder(args.work, [args.data]) as work:
         pairs = opt.held_out_pairs(args, work)
-        result = labels.main(pairs, work / "runs", args.mode, args.warp, args.segmenter, progress=not args.quiet)
+        result = labels.main(pairs, work / "runs", args.mode, args.warp, args.segmenter, progress=not args.quiet,
+                             proposals_model=args.proposals_model)
     if not args.json:
         print(labels.table(result))
     print(json.dumps(result))
@@ -118,6 +129,7 @@ def add_commands(sub, evaluate, bench) -> None:
     g.add_argument("--keyframes", type=opt.COUNT, metavar="T", help="label T query keyframes: linspace(0, L-1, T)")
     p.add_argument("--no-proposals", action="store_true",
                    help="label only the prompted objects (default: also propose the changed objects with VSCDNet)")
+    opt.add_proposals_model(p)
     p.add_argument("--unrestricted-masks", action="store_true",
                    help="keep the segmenter's masks as predicted (default: a box prompt's mask is cut to the box "
                         "+ 5 %%, a click prompt's to the regions holding a positive click); implies "
@@ -147,6 +159,7 @@ def add_commands(sub, evaluate, bench) -> None:
     opt.add_warp(e)
     e.add_argument("--segmenter", default="bundled",
                    help="'bundled' or a SAM / SAM2 ONNX export (folder or file); also for --real and --no-change")
+    opt.add_proposals_model(e)
     e.add_argument("--data", type=Path, help="label these generated pairs instead of generating")
     e.add_argument("--real", type=Path, metavar="DIR",
                    help="instead: the real room revisits with object masks (DIR/obchange_masks, DIR/obchange; e.g. "

@@ -115,7 +115,7 @@ def _fixes(oracle: Prompts, row: dict) -> Prompts:
 
 
 def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "bundled",
-         progress: bool = True) -> dict:
+         progress: bool = True, proposals_model: str = "bundled") -> dict:
     """``annotate pair`` on every pair in ``mode``: ``oracle`` (one box per changed object, no proposals),
     ``auto`` (proposals only) or ``auto+fix`` (the automatic run, then the reviewer's fixes on top)."""
     from pipelines.pair import pipeline
@@ -132,7 +132,7 @@ def main(pairs: list[Path], work: Path, mode: str, warp: str, segmenter: str = "
         write_json(prompts_path, dump(prompts))
         inputs = pipeline.Inputs.for_generated_pair(pair, prompts=prompts_path, segmenter=segmenter,
                                                     proposals=mode != "oracle")
-        conf = pipeline.make_conf("default", warp)
+        conf = pipeline.make_conf("default", warp, proposals_model=proposals_model)
         result = pipeline.main(conf, inputs, out, progress=False)
         row = score_pair(pair, out / "labels", result.tracks)
         row["prompts"] = len(prompts.objects)

@@ -92,7 +92,7 @@ def score_visit(objects: list[dict], labels_dir: Path) -> dict:
 
 
 def main(real: Path, work: Path, mode: str = "auto", warp: str = "auto", progress: bool = True,
-         segmenter: str = "bundled") -> dict:
+         segmenter: str = "bundled", proposals_model: str = "bundled") -> dict:
     from pipelines.pair import pipeline
 
     if mode not in MODES:
@@ -108,7 +108,8 @@ def main(real: Path, work: Path, mode: str = "auto", warp: str = "auto", progres
         prompts_path = out / "prompts.json"
         write_json(prompts_path, dump(oracle_prompts(objects) if mode == "oracle" else Prompts()))
         inputs = pipeline.Inputs(query, earlier, earlier, prompts_path, segmenter, proposals=mode == "auto")
-        result = pipeline.main(pipeline.make_conf("default", warp), inputs, out, progress=False)
+        result = pipeline.main(pipeline.make_conf("default", warp, proposals_model=proposals_model), inputs, out,
+                               progress=False)
         row = {"visit": f"{room} {earlier.name} -> {scene}", **score_visit(objects, out / "labels"),
                "proposals": result.summary["proposals"]}
         rows.append(row)
@@ -122,7 +123,7 @@ def main(real: Path, work: Path, mode: str = "auto", warp: str = "auto", progres
 
 
 def no_change(sets: Path, work: Path, warp: str = "auto", progress: bool = True,
-              segmenter: str = "bundled") -> dict:
+              segmenter: str = "bundled", proposals_model: str = "bundled") -> dict:
     """Real no-change photo sets (``sets/<scene>/*.jpg``: one scene photographed from nearby views, nothing
     moved): per set the even-numbered photos as query and the odd ones as reference and auxiliary, no prompts;
     every query frame labelled with change is a false alarm."""
@@ -146,7 +147,8 @@ def no_change(sets: Path, work: Path, warp: str = "auto", progress: bool = True,
                 if not (parts[role] / f.name).exists():
                     shutil.copyfile(f, parts[role] / f.name)
         inputs = pipeline.Inputs(parts["query"], parts["earlier"], parts["earlier"], segmenter=segmenter)
-        result = pipeline.main(pipeline.make_conf("default", warp), inputs, out / "run", progress=False)
+        result = pipeline.main(pipeline.make_conf("default", warp, proposals_model=proposals_model), inputs,
+                               out / "run", progress=False)
         rows.append({"scene": scene.name, "frames": result.summary["frames"],
                      "frames_with_change": result.summary["frames_with_change"],
                      "objects": result.summary["objects"], "proposals": result.summary["proposals"]})
