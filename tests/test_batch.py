@@ -39,11 +39,19 @@ def _manifest(tmp_path: Path, rows: list[dict], name: str = "manifest.json") -> 
     ({**ROW, "name": "../up"}, "name: expected one plain folder name"),
     ({**ROW, "stride": 2, "keyframes": 5}, "stride or keyframes, not both"),
     ({**ROW, "proposals": "maybe"}, "proposals: expected true or false"),
+    ({**ROW, "proposals_model": "nowhere"}, "proposals_model: "),
 ])
 def test_a_bad_manifest_row_is_named_before_any_work(tmp_path, row, message):
     with pytest.raises(InputError, match="row 1") as e:
         read_manifest(_manifest(tmp_path, [row]))
     assert message in str(e.value)
+
+
+def test_a_rows_proposals_model_reaches_its_job(tmp_path):
+    rows = [{**ROW, "name": "a"}, {**ROW, "name": "b", "proposals_model": "bundled-real"}]
+    jobs = read_manifest(_manifest(tmp_path, rows))
+    assert [jobs[n].conf["proposals"]["model"] for n in ("a", "b")] == ["bundled", "bundled-real"]
+    assert jobs["a"].key() != jobs["b"].key()  # another model: another run, not the cached one
 
 
 def test_names_must_be_unique_and_csv_paths_are_relative_to_the_manifest(tmp_path):

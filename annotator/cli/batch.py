@@ -13,7 +13,7 @@ from annotator.cli import options as opt
 from annotator.errors import CACHE_ERRORS, InputError
 
 FIELDS = {"name", "ref", "query", "aux", "prompts", "warp", "segmenter", "intrinsics", "stride", "keyframes",
-          "proposals"}
+          "proposals", "proposals_model"}
 PATHS = ("ref", "query", "aux", "prompts")
 
 
@@ -47,6 +47,7 @@ def read_manifest(manifest: Path) -> dict:
     """name → ``pipelines.pair.pipeline.Inputs``; paths relative to the manifest's folder; every row checked."""
     from annotator.warps import WARPS
     from pipelines.pair import pipeline
+    from vscd_model.build import SHIPPED, require_model_folder
 
     jobs = {}
     for i, row in enumerate(_rows(manifest), 1):
@@ -83,10 +84,17 @@ def read_manifest(manifest: Path) -> dict:
             proposals = proposals.lower() == "true"
         if not isinstance(proposals, bool):
             raise InputError(f"{where}: proposals: expected true or false, got {proposals!r}")
+        proposals_model = str(row.get("proposals_model", "bundled"))
+        if proposals_model not in SHIPPED:  # a folder, relative to the manifest
+            proposals_model = str(manifest.parent / proposals_model)
+        try:
+            require_model_folder(proposals_model)
+        except InputError as e:
+            raise InputError(f"{where}: proposals_model: {e}") from None
         inputs = pipeline.Inputs(paths["query"], paths["aux"], paths["ref"], paths["prompts"],
                                  segmenter if segmenter == "bundled" else str(manifest.parent / segmenter),
                                  intrinsics, sampling, proposals=proposals)
-        jobs[name] = pipeline.Job(inputs, pipeline.make_conf("default", warp))
+        jobs[name] = pipeline.Job(inputs, pipeline.make_conf("default", warp, proposals_model=proposals_model))
         try:
             pipeline.check_auxiliary(inputs)
         except InputError as e:
