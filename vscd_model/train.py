@@ -211,7 +211,9 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
          real: Path | None = None) -> dict:
     """Train (or, from ``init``'s weights and with its frozen encoder, continue training) and write the model
     folder; ``real`` is the real data folder the conf's real sources come from. A conf with ``encoder_from:
-    segmenter`` continues ``init``'s heads over the bundled segmenter's encoder instead of ``init``'s."""
+    segmenter`` continues ``init``'s heads over the bundled segmenter's encoder instead of ``init``'s; one with
+    ``train_encoder`` trains the segmenter encoder too (at that share of the learning rate, its tokens then not
+    cached) and writes what it learned into the folder's ONNX encoder."""
     check_real(conf, real)
     spec = conf["model"]["encoder"]
     if conf.get("train_encoder") and spec["name"] != "segmenter":
