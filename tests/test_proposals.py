@@ -11,6 +11,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from annotator.cli import main as cli
+from pipelines.pair import pipeline
 from annotator.eval import labels as eval_labels
 from annotator.io.atomic import write_json
 from annotator.io.pairs import read_meta
@@ -439,6 +440,8 @@ def test_the_proposals_run_the_vscdnet_the_command_names(tmp_path):
     out = tmp_path / "run"
     assert cli(["-q", "pair", *RUN, "--proposals-model", "bundled-real", "--keyframes", "3", "--out", str(out)]) == 0
     assert _labels(out)["proposals"]["model"] == "bundled-real"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["proposals_model"] == "bundled-real" and "VSCDNet bundled-real" in pipeline.table(summary)
     saved = np.load(out / "work" / "proposals" / "change_maps.npz")
     recordings = {r: EXAMPLE / f"{r}.mp4" for r in ("reference", "query", "auxiliary")}
     for model, same in (("bundled-real", True), ("bundled", False)):

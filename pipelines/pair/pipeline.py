@@ -201,6 +201,7 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
                "per_object": {t.id: {"kind": t.kind, "source": t.source, "frames": len(t.masks), "stops": t.stops}
                               for t in tracks},
                "proposals": source.counts() if isinstance(source, proposals.ProposalSource) else None,
+               "proposals_model": conf["proposals"]["model"] if isinstance(source, proposals.ProposalSource) else None,
                "seconds": seconds, "inputs_key": inputs_key}
     write_json(out / SUMMARY, summary)  # last: a finished run (what 'annotate batch' skips on a rerun)
     return Result(summary, tracks)
@@ -211,7 +212,8 @@ def table(result: dict) -> str:
              f"{result['frames_with_change']} with change, {result['frames_flagged']} flagged for review"]
     if result.get("proposals") is not None:
         counts = ", ".join(f"{n} {s}" for s, n in result["proposals"].items()) or "none"
-        lines.append(f"  proposals (VSCDNet): {counts} (labels.json 'proposals' lists each, with its box)")
+        lines.append(f"  proposals (VSCDNet {result.get('proposals_model', 'bundled')}): {counts} (labels.json "
+                     "'proposals' lists each, with its box)")
     for oid, o in result["per_object"].items():
         stops = "; ".join(o["stops"]) or "visible to the end"
         lines.append(f"  object {oid} ({o['kind']}, {o['source']}): segmented in {o['frames']} frames; "
