@@ -176,6 +176,18 @@ def test_vscdnet_trains_on_backdrop_pairs_and_no_change_photos(pair, real, tmp_p
         train.check_real(train.confs["smoke-real"], None)
 
 
+def test_every_no_change_split_is_generated_without_change_and_trains_as_no_change(real, tmp_path):
+    """A split named no-change (for training or for validation, so that the checkpoint's choice pays for false
+    alarms) holds pairs whose every query label is empty, and its samples count as the mix's no-change share."""
+    splits = [s for s in data.SPLITS if "nochange" in s]
+    assert "val-backdrop-nochange" in splits
+    for split in splits:
+        (pair,) = data.generate_split(split, 1, tmp_path / split, {"frames": [4, 5], "size": list(SIZE)}, False, real)
+        labels = LabelSet.open(pair / "gt")
+        assert labels.frames and all(labels.mask(f).max() == 0 for f in labels.frames), split
+        assert train._source(split) == "no-change"
+
+
 def test_synth_backdrop_options_are_checked(real, tmp_path, capsys):
     for argv, words in ((["--backdrop", str(real / "redkitchen"), "--viewpoint", "0.3"], "viewpoint"),
                         (["--split", "test"], "--backdrop"),

@@ -78,6 +78,11 @@ confs["bundled-real-3"] = dict(confs["bundled-real"], encoder_from="segmenter", 
 # bundled-real continued on the same mix with its encoder learning too (at 0.3 of the heads' rate): the frames reach
 # the encoder flipped and photometrically changed, as they cannot when its tokens are cached.
 confs["bundled-real-tuned"] = dict(confs["bundled-real"], train_encoder=0.3, iters=800, lr=2e-4, seed=4)
+# bundled-real-tuned trained longer, and chosen and calibrated on a validation set that also holds no-change pairs, a
+# fifth of it (about as often as a real revisit's query frame is without change), so false alarms cost the choice.
+confs["bundled-real-tuned-2"] = dict(
+    confs["bundled-real-tuned"], pairs=dict(confs["bundled-real"]["pairs"], **{"val-backdrop-nochange": 2}),
+    iters=1200, seed=5)
 confs["smoke-real"] = dict(
     confs["smoke-segmenter"], pairs={"train-default": 1, "train-backdrop": 1, "val-backdrop": 1},
     synth={"frames": [4, 6], "size": [96, 72]}, no_change_scenes=True,
