@@ -6,7 +6,9 @@ import json
 
 import cv2
 import numpy as np
+import onnx
 import pytest
+from onnx import numpy_helper
 
 from annotator.cli import main as cli
 from annotator.errors import InputError
@@ -199,12 +201,16 @@ def test_synth_backdrop_options_are_checked(real, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_the_model_continued_on_real_images_ships_beside_the_default():
+def test_the_model_continued_on_real_images_ships_beside_the_default_with_the_encoder_it_learned():
     from vscd_model.build import load_model, model_dir
 
     _, info = load_model("bundled-real")
     _, default = load_model("bundled")
     assert info["model"]["encoder"] == default["model"]["encoder"] and "train-backdrop" in info["splits"]
-    encoder = [(model_dir(m) / "encoder.onnx").read_bytes() for m in ("bundled-real", "bundled")]
-    assert encoder[0] == encoder[1]  # the frozen backbone it was continued with
+    assert info["train"]["train_encoder"] > 0  # its encoder learned with the heads: the default's graph, new weights
+    tuned, base = (onnx.load(model_dir(m) / "encoder.onnx") for m in ("bundled-real", "bundled"))
+    assert [n.op_type for n in tuned.graph.node] == [n.op_type for n in base.graph.node]
+    weights = [{t.name: numpy_helper.to_array(t) for t in m.graph.initializer} for m in (tuned, base)]
+    assert {k: v.shape for k, v in weights[0].items()} == {k: v.shape for k, v in weights[1].items()}
+    assert any(not np.array_equal(v, weights[1][k]) for k, v in weights[0].items())
     assert "non-commercial" in (model_dir("bundled-real") / "MODEL_CARD.md").read_text()

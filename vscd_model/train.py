@@ -64,7 +64,7 @@ confs["bundled-real"] = dict(
            "val-backdrop": 4},
     no_change_scenes=True, mix={"generated": 0.4, "backdrop": 0.35, "no-change": 0.25},
     iters=1000, lr=3e-4, val_every=200, seed=1)
-# bundled-real continued (--init vscd_model/bundled_real): the backdrop pairs also under a new directional light,
+# bundled-real's first stage continued: the backdrop pairs also under a new directional light,
 # more no-change samples, and no-change pairs in validation, so the checkpoint and its calibration pay for false
 # alarms (a frame without change scores F1 0 with any mark). Tried, not shipped: bundled_real's model card.
 confs["bundled-real-2"] = dict(
@@ -79,7 +79,7 @@ confs["bundled-real-3"] = dict(confs["bundled-real"], encoder_from="segmenter", 
 # the encoder flipped and photometrically changed, as they cannot when its tokens are cached.
 confs["bundled-real-tuned"] = dict(confs["bundled-real"], train_encoder=0.3, iters=800, lr=2e-4, seed=4)
 # bundled-real-tuned trained longer, and chosen and calibrated on a validation set that also holds no-change pairs, a
-# fifth of it (about as often as a real revisit's query frame is without change), so false alarms cost the choice.
+# fifth of it, so false alarms cost the choice: the shipped bundled-real's second stage (--init its first stage).
 confs["bundled-real-tuned-2"] = dict(
     confs["bundled-real-tuned"], pairs=dict(confs["bundled-real"]["pairs"], **{"val-backdrop-nochange": 2}),
     iters=1200, seed=5)
