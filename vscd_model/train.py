@@ -241,6 +241,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     model = build_model(conf["model"], root=out_dir)
     if start is not None:
         model.load_state_dict(trainable_state(start), strict=False)
+    parameters = sum(p.numel() for p in model.parameters())  # as it ships: a tuned encoder goes back into its ONNX
     if conf.get("train_encoder"):  # the segmenter's encoder learns too, at this share of the heads' rate
         model.encoder = TunedSegmenterEncoder(model.encoder)
     encoder, key = None, ""
@@ -320,7 +321,7 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
                                        "flow_weight", "seed", "mix", "train_encoder") if k in conf},
         "best_val_f1": round(best, 4), "history": history,
         "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
-        "parameters": sum(p.numel() for p in model.parameters()),
+        "parameters": parameters,
     }
     if previous is not None:
         info["continued_from"] = {k: previous[k] for k in ("train", "history", "train_seconds") if k in previous}

@@ -158,15 +158,14 @@ SEED = integer(0, 2**32 - 1)
 VSCD_MODEL_HELP = ("'bundled' (generated pairs only), 'bundled-real' (continued on real images) or a folder written "
                    "by 'annotate train model'")
 COUNT = integer(1, 100_000)
+PROBABILITY = number(0.0, 1.0)
+SHARE = number(0.0, 1.0, hi_open=True)
 
 
 def add_proposals_model(p: argparse.ArgumentParser) -> None:
     p.add_argument("--proposals-model", default="bundled", metavar="MODEL",
                    help=f"the VSCDNet the automatic proposals run: {VSCD_MODEL_HELP} (default bundled; "
                         "bundled-real finds more on real rooms and is for non-commercial research use: README)")
-
-PROBABILITY = number(0.0, 1.0)
-SHARE = number(0.0, 1.0, hi_open=True)
 
 
 def add_seed(p: argparse.ArgumentParser, default: int = 0, help: str = "random seed") -> None:
