@@ -27,6 +27,9 @@ from annotator.threads import thread_map
 
 INGEST_VERSION = 1
 PNG_END = b"IEND\xaeB`\x82"  # the last 8 bytes of every PNG: its IEND chunk's type and CRC
+# zlib's fastest level with one row filter ("up") instead of libpng's per-row choice: writing 2x and reading 1.6x
+# faster at 640x480, 4 % larger on real photos (smaller on generated frames); lossless either way
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 
 confs = {"default": {"stride": 1, "max_side": 640}}
 
@@ -183,7 +186,7 @@ def main(conf: dict, recording: str | Path, out_dir: str | Path, name: str | Non
             i, (idx, frame) = numbered
             if size != rec.size:
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-            write_image(tmp / f"{i:06d}.png", frame, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            write_image(tmp / f"{i:06d}.png", frame, PNG_PARAMS)
             return idx
 
         written = []
