@@ -152,6 +152,28 @@ def test_raw_masks_are_a_different_run():
     assert propagate.confs["default"]["restrict_masks"] is True and propagate.confs["default"]["refine_masks"] is True
 
 
+def test_segment_every_is_a_propagation_setting_and_the_option_says_its_default():
+    """``annotate pair --segment-every N`` lands in the propagation conf (every object's cache key, and the run's);
+    left out, the conf's default, which the option's help names."""
+    from pathlib import Path
+
+    from annotator.cli import options
+    from annotator.cli import build_parser
+    from annotator.label import propagate
+    from pipelines.pair import pipeline
+
+    example = Path(__file__).parent.parent / "examples" / "pair_0000"
+    inputs = pipeline.Inputs(example / "query.mp4", example / "auxiliary.mp4", example / "reference.mp4")
+    default, every = pipeline.make_conf("default"), pipeline.make_conf("default", segment_every=1)
+    assert default["propagate"]["segment_every"] == propagate.confs["default"]["segment_every"] == \
+        options.SEGMENT_EVERY
+    assert every["propagate"]["segment_every"] == 1 and inputs.key(every) != inputs.key(default)
+    args = build_parser().parse_args(["pair", "--query", "q", "--aux", "a", "--out", "o", "--segment-every", "3"])
+    assert args.segment_every == 3
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["pair", "--query", "q", "--aux", "a", "--out", "o", "--segment-every", "0"])
+
+
 def _object_scene() -> tuple[np.ndarray, np.ndarray]:
     """A noisy grey frame with a noisy red block, and the block's exact mask."""
     rng = np.random.default_rng(1)
@@ -295,7 +317,7 @@ def test_a_track_is_carried_by_the_segmenters_own_mask_and_keeps_the_refined_one
     image, truth = _object_scene()
     model, scene = _Sloppy(), _StillCamera()
     obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(0, (36, 26, 104, 74)),))
-    conf = dict(propagate.confs["default"], min_matches=4)
+    conf = dict(propagate.confs["default"], min_matches=4, segment_every=1)  # the segmenter on every frame
     (track,) = propagate.propagate(conf, Predictor(model, refine=False), scene, scene, [obj], progress=False)
     assert sorted(track.masks) == [0, 1, 2]
     assert all(iou(track.masks[f], truth) > 0.98 for f in track.masks)  # refined: the block itself
@@ -320,3 +342,90 @@ def test_unrestricted_masks_are_not_refined_in_propagation():
     predictor.set_image(scene.image(0))
     raw = predictor.predict(box=np.array([36, 26, 104, 74], np.float32), multimask_output=False).masks[0]
     assert np.array_equal(track.masks[0], raw)
+
+
+class _Panning(_StillCamera):
+    """Six frames of the red block seen by a camera panning 4 px a frame: block and features move together."""
+
+    source_indices = list(range(6))
+    shift = 4
+
+    def __len__(self):
+        return 6
+
+    def truth(self, f):
+        _, truth = _object_scene()
+        return np.roll(truth, self.shift * f, axis=1)
+
+    def image(self, f):
+        image, _ = _object_scene()
+        return np.roll(image, self.shift * f, axis=1)
+
+    def keypoints(self, f):
+        return self.points + np.array([self.shift * f, 0], np.float32)
+
+
+class _Wobbling(_Panning):
+    """As ``_Panning``, but two of every three features on the block are thrown up to 8 px off the pan on each
+    frame: the block does not move as one piece (as a walking person's features do not)."""
+
+    def keypoints(self, f):
+        points = super().keypoints(f)
+        _, truth = _object_scene()
+        on_block = np.flatnonzero(truth[self.points[:, 1].astype(int), self.points[:, 0].astype(int)])
+        moved = on_block[np.arange(len(on_block)) % 3 != 0]
+        points[moved] += np.random.default_rng(f).uniform(-8, 8, (len(moved), 2)).astype(np.float32)
+        return points
+
+
+class _ExactOnImage(OnnxSegmenter):
+    """The red pixels inside the box prompt, and a count of the frames it embeds."""
+
+    name = "exact"
+
+    def __init__(self):
+        self.embedded = 0
+
+    def embed(self, image):
+        self.embedded += 1
+        return Embedding({"red": image[..., 0] > 160}, image.shape[:2])
+
+    def decode(self, embedding, prompts, multimask):
+        out = []
+        for p in prompts:
+            x0, y0, x1, y1 = (int(round(v)) for v in p.box)
+            mask = np.zeros_like(embedding.tensors["red"])
+            mask[y0:y1, x0:x1] = embedding.tensors["red"][y0:y1, x0:x1]
+            out.append(Prediction(mask[None], np.ones(1, np.float32), np.zeros((1, 256, 256), np.float32)))
+        return out
+
+
+def test_a_track_crosses_the_frames_between_segmented_ones_with_its_mask_moved_by_the_features(tmp_path):
+    """``segment_every`` 2: the segmenter embeds only every second frame (and the prompted one); on the frames
+    between, the mask is the last one moved by the features, here the block where it is; not where the features on
+    the mask do not move together."""
+    from annotator.label import propagate
+    from annotator.label.prompts import FramePrompt, ObjectPrompt
+    from annotator.label.tracks import ObjectTrack
+    from annotator.metrics import iou
+
+    scene = _Panning()
+    obj = ObjectPrompt(1, "appeared", "query", (FramePrompt(1, (36 + 4, 26, 104 + 4, 74)),))
+    every = {}
+    for n in (1, 2):
+        model = _ExactOnImage()
+        conf = dict(propagate.confs["default"], min_matches=4, segment_every=n)
+        (track,) = propagate.propagate(conf, Predictor(model, refine=False), scene, scene, [obj], progress=False)
+        every[n] = model.embedded
+        assert sorted(track.masks) == list(range(6)) and track.carried == ({3, 5} if n == 2 else set())
+        assert track.record()["frames_segmented"] == 6 - len(track.carried)
+        assert all(iou(track.masks[f], scene.truth(f)) > 0.98 for f in track.masks), n
+    assert every == {1: 6, 2: 4}  # frames 0, 1 (prompted), 2, 4
+    model = _ExactOnImage()  # where most features on the mask disagree with the motion, the segmenter runs after all
+    conf = dict(propagate.confs["default"], min_matches=4, segment_every=2)
+    (wobbly,) = propagate.propagate(conf, Predictor(model, refine=False), _Wobbling(), _Wobbling(), [obj],
+                                    progress=False)
+    assert model.embedded == 6 and not wobbly.carried and sorted(wobbly.masks) == list(range(6))
+    track.save(tmp_path / "track.npz", "key")  # the cache keeps which frames were carried
+    again = ObjectTrack.load(tmp_path / "track.npz", "key", ObjectTrack(1, "appeared", "query"))
+    assert again.carried == {3, 5} and again.record()["frames_carried"] == 2

@@ -38,7 +38,8 @@ def cmd_pair(args) -> None:
     inputs = pipeline.Inputs(args.query, args.aux, args.ref, args.prompts, args.segmenter, args.intrinsics, sampling,
                              proposals=not args.no_proposals)
     conf = pipeline.make_conf("default", args.warp, restrict_masks=not args.unrestricted_masks,
-                              refine_masks=not args.unrefined_masks, proposals_model=args.proposals_model)
+                              refine_masks=not args.unrefined_masks, proposals_model=args.proposals_model,
+                              segment_every=args.segment_every)
     result = pipeline.main(conf, inputs, args.out, progress=not args.quiet, force=args.force,
                            verbose=args.verbose)
     print(pipeline.table(result.summary))
@@ -102,8 +103,8 @@ def cmd_bench_pair(args) -> None:
     from annotator.bench import pair
 
     with opt.work_folder(args.work) as work:
-        rows = [pair.main(n, args.size, args.changes, args.seed, args.warp, work, not args.quiet, args.proposals)
-                for n in args.lengths]
+        rows = [pair.main(n, args.size, args.changes, args.seed, args.warp, work, not args.quiet, args.proposals,
+                          args.segment_every) for n in args.lengths]
     for row in rows:
         print(pair.table(row))
     print(json.dumps({"pair_benchmark": rows}))
@@ -137,6 +138,7 @@ def add_commands(sub, evaluate, bench) -> None:
     p.add_argument("--unrefined-masks", action="store_true",
                    help="keep the segmenter's mask boundaries (default: moved to the image's edges by GrabCut "
                         "within 3 px)")
+    opt.add_segment_every(p)
     p.add_argument("--spawn", action="store_true", help="open the review in the Rerun viewer when done")
     opt.add_force(p)
     p.set_defaults(func=cmd_pair)
@@ -177,6 +179,7 @@ def add_commands(sub, evaluate, bench) -> None:
     b.add_argument("--changes", type=opt.integer(0, 200), default=10, help="changed objects")
     opt.add_warp(b, "homography")
     b.add_argument("--proposals", action="store_true", help="the automatic mode: no prompts, the proposals only")
+    opt.add_segment_every(b)
     opt.add_seed(b)
     b.add_argument("--work", type=Path, help="keep the generated pairs here (reruns reuse them)")
     b.set_defaults(func=cmd_bench_pair)

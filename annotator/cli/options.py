@@ -168,6 +168,16 @@ def add_proposals_model(p: argparse.ArgumentParser) -> None:
                         "bundled-real finds more on real rooms and is for non-commercial research use: README)")
 
 
+SEGMENT_EVERY = 2  # propagation's default (annotator.label.propagate.confs; a test holds the two together)
+
+
+def add_segment_every(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--segment-every", type=COUNT, metavar="N",
+                   help=f"run the segmenter on every N-th frame of a track and carry the mask across the frames "
+                        f"between by the features' motion (default {SEGMENT_EVERY}; 1: segment every frame, "
+                        "slower, for objects that change shape fast)")
+
+
 def add_seed(p: argparse.ArgumentParser, default: int = 0, help: str = "random seed") -> None:
     p.add_argument("--seed", type=SEED, default=default, help=f"{help} (0..2^32-1; default {default})")
 

@@ -46,7 +46,10 @@ def cmd_eval_propagation(args) -> None:
 
     if args.overlays:
         opt.check_output(args.overlays, [args.davis])
-    result = propagation.main(propagate.confs[args.conf], args.model, args.davis, args.cache, args.videos,
+    conf = propagate.confs[args.conf]
+    if args.segment_every is not None:
+        conf = dict(conf, segment_every=args.segment_every)
+    result = propagation.main(conf, args.model, args.davis, args.cache, args.videos,
                               args.overlays, progress=not args.quiet)
     if not args.json:
         print(propagation.table(result))
@@ -90,6 +93,7 @@ def add_commands(train, evaluate) -> None:
     p.add_argument("--videos", nargs="+", metavar="VIDEO", help="only these videos (default: all)")
     p.add_argument("--model", default="bundled", help="'bundled' or a SAM v1 / SAM2 ONNX export (folder or file)")
     opt.add_named(p, "--conf", opt.ConfNames("annotator.label.propagate"), "default", "CONF", "propagation settings")
+    opt.add_segment_every(p)
     p.add_argument("--overlays", type=Path, help="save every 10th frame's overlay here (true outline green, mask red)")
     opt.add_cache(p, "eval-propagation", "the videos' ingested frames and features")
     opt.add_json(p)

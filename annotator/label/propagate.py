@@ -14,7 +14,10 @@ features, and where that one runs away too the track stops, saying so. An object
 left the view, was occluded, the features lost it) is looked for again for a while where the
 features carry the place it was lost, and taken up again where the mask there passes the checks.
 Every recording is swept once forward and once backward, all its objects together, so each frame is
-embedded at most twice.
+embedded at most twice. By default the segmenter runs on every second frame only (``segment_every``): on the
+frames between, where the features on the mask move together, the segmenter's last mask is moved on by their
+motion and refined on the frame's edges: as good a frame's distance away, without the embedding (labels.json
+counts those frames as carried).
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ confs = {"default": {"min_iou": 0.3, "min_matches": 8, "ransac_px": 3.0, "box_ma
                      "match": match.confs["mnn-ratio"], "kept_embeddings": 64, "restrict_masks": True,
                      "refine_masks": True, "max_growth": 2.0, "max_box_fill": 0.97, "box_fill_margin": 0.02,
                      "max_anchor_appearance_change": 0.8, "max_lost_frames": 30, "pick_up_every": 2,
-                     "mask_motion": True, "mask_margin": 3}}
+                     "mask_motion": True, "mask_margin": 3, "segment_every": 2,
+                     "carry_agreement": 0.5}}
 # kept_embeddings: frames the forward sweep embeds and the backward sweep will need again are kept (4 MB each)
 # max_appearance_change: Bhattacharyya distance of the hue-saturation histograms of the object's mask in two
 # neighbouring frames; above it the moved box holds something else (a wide pan, a lost track)
@@ -58,6 +62,10 @@ confs = {"default": {"min_iou": 0.3, "min_matches": 8, "ransac_px": 3.0, "box_ma
 # mask_motion: a track moves with the features on its own mask (grown by mask_margin px), not all inside its box
 # max_lost_frames, pick_up_every: a track that stopped is looked for again (every so many frames, so long) where
 # the features carry the place it was lost; taken up where a mask there passes the checks and looks like the anchor
+# segment_every: the segmenter runs on every n-th frame of a sweep (and on every prompted one); a track crosses the
+# frames between with the segmenter's last mask moved by the features on it, refined on that frame's edges (no
+# embedding, no decoding); the segmenter runs there after all where the moved mask leaves nothing in the frame, or
+# where fewer than carry_agreement of the features on the mask agree with the motion (it changed shape)
 
 
 @dataclass
@@ -83,6 +91,7 @@ class Lost:
     box: tuple
     last: int
     frames: int = 0  # frames looked through since
+    looked: int = 0  # ``frames`` when it was last looked for
 
 
 def box_fill(mask: np.ndarray) -> float:
@@ -108,6 +117,12 @@ class Motion:
         """The 2×3 similarity carrying ``box`` of frame a into frame b, or None where too few matches agree: from
         the features on the object's ``mask`` (where given, grown by ``mask_margin`` px), else those inside its box,
         else the frame's."""
+        return self.fit(box, a, b, size, mask)[0]
+
+    def fit(self, box, a: int, b: int, size: tuple[int, int], mask: np.ndarray | None = None
+            ) -> tuple[np.ndarray | None, float]:
+        """``similarity``, and the share of the features on ``mask`` that agree with it (0 where there were too few
+        and it came from the box's or the frame's): how rigidly the object moved."""
         src, dst = self(a, b)
         x0, y0, x1, y1 = grow(box, self.conf["box_margin"], size)
         inside = (src[:, 0] >= x0) & (src[:, 0] < x1) & (src[:, 1] >= y0) & (src[:, 1] < y1)
@@ -117,13 +132,13 @@ class Motion:
             grown = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
             px = np.clip(np.round(src).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
             choices.insert(0, grown[px[:, 1], px[:, 0]])
-        for sel in choices:  # the object's own features, else the frame's
+        for i, sel in enumerate(choices):  # the object's own features, else the frame's
             if sel.sum() >= self.conf["min_matches"]:
                 M, inl = cv2.estimateAffinePartial2D(src[sel], dst[sel], method=cv2.RANSAC,
                                                      ransacReprojThreshold=self.conf["ransac_px"])
                 if M is not None and inl.sum() >= self.conf["min_matches"]:
-                    return M
-        return None
+                    return M, float(inl.sum() / sel.sum()) if mask is not None and i == 0 else 0.0
+        return None, 0.0
 
     def move_box(self, box, a: int, b: int, size: tuple[int, int]) -> tuple[tuple | None, str]:
         """``box`` of frame a carried into frame b, or None with the reason."""
@@ -244,11 +259,15 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
 
     lost: dict[int, Lost] = {}  # object -> where it was lost (a track that stopped, carried by the features)
 
+    def segmented(f: int) -> bool:
+        """Whether the segmenter runs on ``f`` (else live tracks cross it with their masks moved by the features)."""
+        return f % conf["segment_every"] == 0
+
     def step(track: ObjectTrack, box, prev: int, f: int) -> tuple | None:
         """The track carried from ``prev`` into ``f``: its new box, or None (the reason recorded, the object
         marked lost)."""
         own = raw.get((track.id, prev)) if prev in prompts[track.id] else raw.pop((track.id, prev), None)
-        M = motion.similarity(box, prev, f, frames.size, own if conf["mask_motion"] else None)
+        M, agreement = motion.fit(box, prev, f, frames.size, own if conf["mask_motion"] else None)
         moved = box if M is None else moved_box(box, M)
         visible, why = (None, "the features lost it") if M is None else _visible(moved, frames.size, conf)
         if visible is None:
@@ -257,6 +276,13 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             return None
         anchor = held[track.id]
         anchor.carry(M)
+        if not segmented(f) and own is not None and agreement >= conf["carry_agreement"]:
+            carried = cv2.warpAffine(own.astype(np.uint8), M, frames.size, flags=cv2.INTER_NEAREST) > 0
+            if carried.any():
+                finish(track, f, carried, FramePrompt(f, box_of(carried)))
+                track.scores[f] = track.scores[prev]
+                track.carried.add(f)
+                return box_of(carried)
         embed(f)
         prompt = FramePrompt(f, visible)
         mask, score = predictor.best_mask(prompt.box, prompt.points, prompt.labels)
@@ -289,8 +315,9 @@ def propagate(conf: dict, predictor: Predictor, frames: FrameSet, features: Feat
             del lost[track.id]
             return None
         box, _ = _visible(where.box, frames.size, conf)
-        if box is None or where.frames % conf["pick_up_every"]:
+        if box is None or where.frames - where.looked < conf["pick_up_every"] or not segmented(f):
             return None
+        where.looked = where.frames
         embed(f)
         prompt = FramePrompt(f, box)
         mask, score = predictor.best_mask(prompt.box, prompt.points, prompt.labels)

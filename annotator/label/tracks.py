@@ -68,6 +68,7 @@ class ObjectTrack:
     label: str = ""
     unmarked: set[int] = field(default_factory=set)  # proposals: frames where VSCDNet does not mark the mask
     single_view: bool = False  # a proposal seen on one view only, where no other view shows its place
+    carried: set[int] = field(default_factory=set)  # frames whose mask the features carried from a segmented one
 
     def __post_init__(self):
         if not isinstance(self.masks, BoxedMasks):
@@ -76,8 +77,10 @@ class ObjectTrack:
     def record(self) -> dict:
         """What labels.json says of the object."""
         record = {"kind": self.kind, "label": self.label or f"object {self.id}", "recording": self.recording,
-                  "source": self.source, "frames_segmented": len(self.masks), "prompt_frames": self.prompt_frames,
-                  "propagation_stopped": self.stops}
+                  "source": self.source, "frames_segmented": len(self.masks) - len(self.carried),
+                  "prompt_frames": self.prompt_frames, "propagation_stopped": self.stops}
+        if self.carried:
+            record["frames_carried"] = len(self.carried)
         if self.unmarked:
             record["unmarked_frames"] = sorted(self.unmarked)
         if self.single_view:
@@ -92,7 +95,8 @@ class ObjectTrack:
                              "shape": np.array(shape, np.int64),
                              "bits": np.stack([np.packbits(self.masks[f]) for f in frames]) if frames
                              else np.zeros((0, 0), np.uint8),
-                             "meta": np.array(json.dumps({"stops": self.stops, "prompt_frames": self.prompt_frames}))})
+                             "meta": np.array(json.dumps({"stops": self.stops, "prompt_frames": self.prompt_frames,
+                                                          "carried": sorted(self.carried)}))})
 
     @classmethod
     def load(cls, path: Path, key: str, base: "ObjectTrack") -> "ObjectTrack | None":
@@ -105,7 +109,7 @@ class ObjectTrack:
             meta = json.loads(str(d["meta"]))
             scores = {int(f): float(s) for f, s in zip(d["frames"], d["scores"])}
             return cls(base.id, base.kind, base.recording, masks, scores, base.source, meta["prompt_frames"],
-                       meta["stops"], base.label)
+                       meta["stops"], base.label, carried=set(meta["carried"]))
 
         return load_npz(path, key, read)
 

@@ -132,7 +132,8 @@ class _Disappeared:
         for j, w in zip(sources, chosen):
             rows.append({"frame": int(self.inputs.matched.frames[track.recording].source_indices[j]),
                          "mode": w.reason.split(":")[0] if w.mode == "auto" else w.mode, "reliable": w.reliable,
-                         "reason": w.reason, "predicted_iou": round(track.scores.get(j, 1.0), 3)})
+                         "reason": w.reason, "predicted_iou": round(track.scores.get(j, 1.0), 3),
+                         "mask": "carried by the features" if j in track.carried else "segmented"})
             if w.mask is not None:
                 warped.append(w.mask)
         flags = []
@@ -210,8 +211,9 @@ def main(conf: dict, inputs: Inputs, out: Path, force: bool = False) -> tuple[Pa
                     (["cut by the border"] if touches_border(t.masks[q]) else []) + \
                     ([UNMARKED] if q in t.unmarked else []) + ([SINGLE_VIEW] if t.single_view else [])
                 ids[t.masks[q] & (ids == 0)] = t.id
+                mode = "carried in the query by the features" if q in t.carried else "segmented in the query"
                 rec["objects"][t.id] = {"kind": "appeared", "confidence": round(t.scores[q], 3), "flags": flags,
-                                        "sources": [{"frame": frame, "mode": "segmented in the query",
+                                        "sources": [{"frame": frame, "mode": mode,
                                                      "predicted_iou": round(t.scores[q], 3)}]}
                 continue
             oid, warp = t.id, disappeared[t.id]

@@ -79,14 +79,18 @@ STAGES = {"chain": chain.confs, "reconstruct": reconstruct.confs, "coverage": co
 
 
 def make_conf(name: str = "default", warp: str = "auto", restrict_masks: bool = True,
-              refine_masks: bool = True, proposals_model: str = "bundled") -> dict:
+              refine_masks: bool = True, proposals_model: str = "bundled", segment_every: int | None = None) -> dict:
     """The pipeline conf ``name`` with the command's options set in the stage each belongs to: ``warp`` in the
     union's (where it is not ``homography`` a reconstruction is made), the masks' restriction to what a prompt
-    allows (``segment.prompt_region``) and their refinement on the image's edges (``segment.refine``) in
-    propagation's, the VSCDNet the automatic proposals run (a shipped model's name or a folder) in theirs."""
+    allows (``segment.prompt_region``), their refinement on the image's edges (``segment.refine``) and the frames
+    the segmenter runs on (``segment_every``; None: the conf's) in propagation's, the VSCDNet the automatic
+    proposals run (a shipped model's name or a folder) in theirs."""
     conf = resolved(confs[name])
-    return dict(conf, propagate=dict(conf["propagate"], restrict_masks=restrict_masks, refine_masks=refine_masks),
-                union=dict(conf["union"], warp=warp), proposals=dict(conf["proposals"], model=str(proposals_model)))
+    propagation = dict(conf["propagate"], restrict_masks=restrict_masks, refine_masks=refine_masks)
+    if segment_every is not None:
+        propagation["segment_every"] = segment_every
+    return dict(conf, propagate=propagation, union=dict(conf["union"], warp=warp),
+                proposals=dict(conf["proposals"], model=str(proposals_model)))
 
 
 def resolved(conf: dict) -> dict:

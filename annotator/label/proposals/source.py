@@ -115,6 +115,8 @@ class ProposalSource(MaskSource):
             for f, mask in t.masks.items():
                 if f not in same.masks:
                     same.masks[f], same.scores[f] = mask, t.scores[f]
+                    if f in t.carried:
+                        same.carried.add(f)
             proposed[same.id].frames = sorted(set(proposed[same.id].frames) | set(proposed[t.id].frames))
             proposed[t.id].decide(Status.MERGED, f"merged into {same.id} (the same object)")
         for p in (p for p in self.proposals if p.status in UNTRACKED):
