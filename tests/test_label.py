@@ -212,6 +212,8 @@ def test_annotate_pair_end_to_end_on_the_example(tmp_path, capsys):
     labels = LabelSet.open(out / "labels")
     index = json.loads((out / "labels" / "labels.json").read_text())
     assert index["mask_source"] == "prompt" and all(o["source"] == "prompt" for o in index["objects"].values())
+    carried = {int(k): o.get("frames_carried", 0) for k, o in index["objects"].items()}
+    assert any(carried.values()) and carried == {int(k): o["carried"] for k, o in summary["per_object"].items()}
     result = eval_labels.score_pair(EXAMPLE, out / "labels", [])
     assert result["f1"] >= 0.9 and result["object_recall"] == 1.0
 

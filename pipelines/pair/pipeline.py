@@ -202,8 +202,8 @@ def main(conf: dict, inputs: Inputs, out: Path, progress: bool = True, force: bo
                "reconstruction": reconstruct.summary(model, frames) if model is not None else None,
                "reference_views": views.summary() if views is not None else None,
                "recomputed_objects": getattr(source, "recomputed", None),
-               "per_object": {t.id: {"kind": t.kind, "source": t.source, "frames": len(t.masks), "stops": t.stops}
-                              for t in tracks},
+               "per_object": {t.id: {"kind": t.kind, "source": t.source, "frames": len(t.masks),
+                                     "carried": len(t.carried), "stops": t.stops} for t in tracks},
                "proposals": source.counts() if isinstance(source, proposals.ProposalSource) else None,
                "proposals_model": conf["proposals"]["model"] if isinstance(source, proposals.ProposalSource) else None,
                "seconds": seconds, "inputs_key": inputs_key}
@@ -220,7 +220,8 @@ def table(result: dict) -> str:
                      "'proposals' lists each, with its box)")
     for oid, o in result["per_object"].items():
         stops = "; ".join(o["stops"]) or "visible to the end"
-        lines.append(f"  object {oid} ({o['kind']}, {o['source']}): segmented in {o['frames']} frames; "
+        carried = f" ({o['carried']} of them carried by the features)" if o["carried"] else ""
+        lines.append(f"  object {oid} ({o['kind']}, {o['source']}): masks on {o['frames']} frames{carried}; "
                      f"propagation: {stops}")
     if result["reconstruction"] is not None:
         lines.append("  " + reconstruct.summary_line(result["reconstruction"]))
