@@ -173,9 +173,9 @@ SEGMENT_EVERY = 2  # propagation's default (annotator.label.propagate.confs; a t
 
 def add_segment_every(p: argparse.ArgumentParser) -> None:
     p.add_argument("--segment-every", type=COUNT, metavar="N",
-                   help=f"run the segmenter on every N-th frame of a track and carry the mask across the frames "
-                        f"between by the features' motion (default {SEGMENT_EVERY}; 1: segment every frame, "
-                        "slower, for objects that change shape fast)")
+                   help=f"run the segmenter on every N-th frame of a track; on the frames between, carry its mask "
+                        f"by the features' motion where they move together (default {SEGMENT_EVERY}; 1: segment "
+                        "every frame, slower)")
 
 
 def add_seed(p: argparse.ArgumentParser, default: int = 0, help: str = "random seed") -> None:
