@@ -43,8 +43,7 @@ def main(frames: int, size: list[int], changes: int, seed: int, warp: str, work:
     if proc.returncode:
         raise RuntimeError(f"benchmark process failed:\n{proc.stderr[-2000:]}")
     res = json.loads(proc.stdout.strip().splitlines()[-1])
-    res.update(size=size, warp=warp, proposals=proposals, segment_every=res["segment_every"],
-               query_fps=round(res["frames"] / res["total_s"], 2),
+    res.update(size=size, warp=warp, proposals=proposals, query_fps=round(res["frames"] / res["total_s"], 2),
                fps_per_stage={k: round(res["frames"] / v, 1) if v else None for k, v in res["seconds"].items()})
     return res
 
