@@ -10,7 +10,8 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-from annotator.cli import main as cli
+from annotator.cli import build_parser, main as cli
+from annotator.cli.data import synth_conf
 from annotator.errors import InputError
 from annotator.geometry import PinholeCamera, project
 from annotator.io.labels import LabelSet
@@ -161,6 +162,71 @@ def test_stretches_keep_the_held_out_windows_out_of_training(real):
                 assert ((s.query >= windows["query"][0]) & (s.query < windows["query"][1])).all()
 
 
+def _turned(yaw_deg: float, roll_deg: float = 0.0) -> np.ndarray:
+    """A cam_from_world pose turned by yaw about the world's y axis, then rolled about its own optical axis."""
+    yaw, roll = np.radians(yaw_deg), np.radians(roll_deg)
+    turn = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    spin = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[:3, :3] = spin @ turn
+    return pose
+
+
+def test_a_wider_viewpoint_draws_references_that_look_at_the_query_from_other_directions():
+    """``viewpoint`` 0 draws among the stretch pairs that see at least 0.75 of the best overlap (the draw before the
+    setting existed); 1 among the fifth, of those that see half of it, whose views differ most in direction. The
+    angle is between optical axes: a camera rolled about its axis looks the same way."""
+    angles = backdrop.view_angles(np.stack([_turned(0), _turned(30), _turned(90), _turned(30, roll_deg=45)]))
+    assert angles[0, 1:] == pytest.approx([30, 90, 30], abs=1e-6) and angles[1, 3] == pytest.approx(0, abs=1e-4)
+    rng = np.random.default_rng(0)
+    candidates = [(float(o), float(a), k, k) for k, (o, a) in enumerate(zip(rng.uniform(0.2, 1, 200),
+                                                                            rng.uniform(0, 40, 200)))]
+    best = max(c[0] for c in candidates)
+    assert backdrop.keep_viewpoints(candidates, 0.0) == [c for c in candidates if c[0] >= 0.75 * best]
+    seen_half = [c for c in candidates if c[0] >= 0.5 * best]
+    wide = backdrop.keep_viewpoints(candidates, 1.0)
+    assert len(wide) == int(np.ceil(0.2 * len(seen_half))) and set(wide) <= set(seen_half)
+    assert min(c[1] for c in wide) >= max(c[1] for c in seen_half if c not in wide)
+    # a sweep whose frames 40-79 look at everything from 40 degrees away (5 elsewhere), every frame seeing all:
+    # with viewpoint 1 every reference stretch starts there; the draw of viewpoint 0 does not care
+    n, index = 200, np.arange(0, 200, 5)
+    overlap = np.ones((len(index), len(index)))
+    angles = np.where((index >= 40) & (index < 80), 40.0, 5.0)[None].repeat(len(index), 0)
+    starts = {v: [backdrop.choose_stretches(np.random.default_rng(seed), n, index, overlap, "train", (10, 10), v,
+                                            angles).reference.min() for seed in range(20)] for v in (0.0, 1.0)}
+    assert all(40 <= s < 80 for s in starts[1.0]) and not all(40 <= s < 80 for s in starts[0.0])
+
+
+def test_the_viewpoint_of_a_backdrop_pair_is_a_setting_that_keeps_cached_pairs(real):
+    """``annotate synth --backdrop DIR --viewpoint V`` reaches the conf (it was refused); 0, the draw before the
+    setting existed, hashes as pairs cached then, so they stay valid; another value is another pair."""
+    args = build_parser().parse_args(["synth", "--out", "x", "--backdrop", str(real / "redkitchen"),
+                                      "--viewpoint", "1"])
+    conf = synth_conf(args)
+    assert conf["viewpoint"] == 1.0
+    before = {k: v for k, v in conf.items() if k != "viewpoint"}
+    assert generate._conf_hash(dict(conf, viewpoint=0.0), 2, 0) == generate._conf_hash(before, 2, 0)
+    assert generate._conf_hash(conf, 2, 0) != generate._conf_hash(before, 2, 0)
+    assert data.SPLIT_SYNTH["train-backdrop-wide"]["viewpoint"] == 1.0
+    assert train._source("train-backdrop-wide") == "backdrop"
+
+
+def test_eval_model_measures_on_held_out_backdrop_pairs_of_a_wider_viewpoint(real, tmp_path, capsys, monkeypatch):
+    """``annotate eval model --preset backdrop --viewpoint 1``: the held-out test pairs are drawn with the setting
+    (their own folder beside the default's) and the result says it."""
+    monkeypatch.setitem(generate.confs["backdrop"], "frames", [4, 5])  # short pairs: the test sweep has 80 frames
+    monkeypatch.setitem(generate.confs["backdrop"], "size", list(SIZE))
+    work = tmp_path / "eval"
+    assert cli(["-q", "eval", "model", "--preset", "backdrop", "--viewpoint", "1", "--real-train", str(real),
+                "--pairs", "1", "--keyframes", "4", "--work", str(work), "--cache", str(tmp_path / "cache"),
+                "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["viewpoint"] == 1.0 and result["pairs"] == 1
+    (pair,) = (work / "pairs").glob("backdrop-viewpoint1-0/pair_*")
+    meta = json.loads((pair / "meta.json").read_text())
+    assert meta["conf"]["viewpoint"] == 1.0 and meta["backdrop"]["split"] == "test"
+
+
 def test_vscdnet_trains_on_backdrop_pairs_and_no_change_photos(pair, real, tmp_path):
     packed = data.pack(pair, 64, tmp_path / "cache")
     labels = LabelSet.open(pair / "gt")
@@ -191,7 +257,7 @@ def test_every_no_change_split_is_generated_without_change_and_trains_as_no_chan
 
 
 def test_synth_backdrop_options_are_checked(real, tmp_path, capsys):
-    for argv, words in ((["--backdrop", str(real / "redkitchen"), "--viewpoint", "0.3"], "viewpoint"),
+    for argv, words in ((["--backdrop", str(real / "redkitchen"), "--motion-blur", "0.3"], "motion_blur"),
                         (["--split", "test"], "--backdrop"),
                         (["--relight", "0.5"], "--backdrop"),
                         (["--backdrop", str(real / "redkitchen"), "--preset", "hard"], "--preset"),
@@ -199,6 +265,10 @@ def test_synth_backdrop_options_are_checked(real, tmp_path, capsys):
         assert cli(["synth", "--out", str(tmp_path / "out"), *argv]) != 0
         assert words in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+    for argv in (["--viewpoint", "0.5"], ["--viewpoint", "0.5", "--no-change", "test", "--real-train", str(real)]):
+        assert cli(["eval", "model", "--work", str(tmp_path / "eval"), *argv]) != 0  # generated presets set their own
+        assert "--viewpoint goes with --preset backdrop" in capsys.readouterr().err
+    assert not (tmp_path / "eval").exists()
 
 
 def test_the_model_continued_on_real_images_ships_beside_the_default_with_the_encoder_it_learned():

@@ -42,11 +42,14 @@ SPLITS = {  # name: (generator seed, preset)
     "train-backdrop-nochange-relit": (5_400_000, "backdrop"),
     "val-backdrop-nochange-relit": (5_500_000, "backdrop"),  # so the calibration sees false alarms
     "val-backdrop-nochange": (5_600_000, "backdrop"),  # the same under the sweep's own light
+    # the reference stretch drawn among those whose frames see the query's surfaces from the most different
+    # directions (annotate synth --viewpoint 1): the held-out pairs and the real revisits are wider than the draw
+    "train-backdrop-wide": (5_700_000, "backdrop"),
 }
 NO_CHANGE = {"changes": [0, 0], "objects": [0, 2]}
 RELIT = {"relight": 0.8, "lighting_change": 0.6}
 SPLIT_SYNTH = {"train-backdrop-nochange": NO_CHANGE, "train-backdrop-relit": RELIT,
-               "train-backdrop-nochange-relit": {**NO_CHANGE, **RELIT},
+               "train-backdrop-nochange-relit": {**NO_CHANGE, **RELIT}, "train-backdrop-wide": {"viewpoint": 1.0},
                "val-backdrop-nochange-relit": {**NO_CHANGE, **RELIT}, "val-backdrop-nochange": NO_CHANGE}
 BACKDROP_SWEEP = "redkitchen"  # under the real_train folder
 NOCHANGE_PHOTOS = "hope_nochange"  # REAL/hope_nochange/scene_NNNN/*.jpg: photos of one scene, nothing moved

@@ -80,23 +80,24 @@ def tune_baseline(pairs: list[Path], keyframes: int, work: Path, progress: bool 
 
 
 def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cache: Path, keyframes: int = 32,
-         progress: bool = True, precision: str = "auto", real: Path | None = None) -> dict:
+         progress: bool = True, precision: str = "auto", real: Path | None = None, viewpoint: float = 0.0) -> dict:
     """``preset`` backdrop: the test pairs on the held-out part of the real sweep ``real/redkitchen`` with
-    held-out photos' objects (``annotator.synth.backdrop``), the baseline tuned on validation pairs of its
-    training part."""
+    held-out photos' objects (``annotator.synth.backdrop``; ``viewpoint`` > 0 draws their references from
+    other directions), the baseline tuned on validation pairs of its training part."""
     net, info = load_model(model)  # a wrong --model is reported before any generating
     check_held_out(model, seed, pairs)
     if preset == "backdrop":
         if real is None:
             raise InputError("--preset backdrop draws on the real sweep: give --real-train DIR "
                              "(e.g. ../shared/data/real_train)")
-        conf = data.backdrop_conf(real, "test")
+        conf = data.backdrop_conf(real, "test", viewpoint=viewpoint)
     else:
         conf = generate.make_conf(preset)
-    test = generate.main(conf, work / "pairs" / f"{preset}-{seed}", pairs=pairs, seed=seed, progress=progress)
+    name = f"{preset}-{seed}" if not viewpoint else f"{preset}-viewpoint{viewpoint:g}-{seed}"
+    test = generate.main(conf, work / "pairs" / name, pairs=pairs, seed=seed, progress=progress)
     val = data.generate_split(f"val-{preset}", 2 if preset == "hard" else 4, cache, progress=progress, real=real)
     tuned = tune_baseline(val, keyframes, work / f"val-{preset}", progress)
-    pred_root = work / "pred" / f"{preset}-{seed}"
+    pred_root = work / "pred" / name
     threshold, min_area = mask_settings(info)
     predictor = VSCDPredictor(net, precision=precision)
     base = ImageDifferenceBaseline({"threshold": tuned["threshold"], "min_area": tuned["min_area"]})
@@ -119,6 +120,7 @@ def main(model: str | Path, preset: str, seed: int, pairs: int, work: Path, cach
                              strata=res["strata"])
     best_base = methods[BASELINE]["f1"]
     return {"preset": preset, "seed": seed, "pairs": len(test), "keyframes": keyframes, "model": str(model),
+            **({"viewpoint": viewpoint} if viewpoint else {}),
             "precision": predictor.precision,
             "model_calibration": {"threshold": threshold, "min_area": min_area},
             "baseline_calibration": {"threshold": tuned["threshold"], "min_area": tuned["min_area"]},

@@ -94,6 +94,9 @@ def cmd_train_model(args) -> None:
 def cmd_eval_model(args) -> None:
     from vscd_model import evaluate
 
+    if args.viewpoint is not None and (args.preset != "backdrop" or args.real or args.no_change):
+        raise InputError("--viewpoint goes with --preset backdrop (the held-out real-backdrop pairs); a generated "
+                         "preset sets its own")
     if args.no_change:
         if not args.real_train:
             raise InputError("--no-change needs --real-train DIR (the folder holding hope_nochange/)")
@@ -114,7 +117,7 @@ def cmd_eval_model(args) -> None:
     with opt.work_folder(args.work) as work:
         result = evaluate.main(args.model, args.preset, args.seed, args.pairs, work, args.cache,
                                args.keyframes, progress=not args.quiet, precision=args.precision,
-                               real=args.real_train)
+                               real=args.real_train, viewpoint=args.viewpoint or 0.0)
     if not args.json:
         print(evaluate.table(result))
     print(json.dumps(result))
@@ -209,6 +212,9 @@ def add_commands(sub, train, evaluate, bench) -> None:
     e.add_argument("--real-train", type=Path, metavar="DIR",
                    help="the real training data folder (e.g. ../shared/data/real_train): the sweep --preset backdrop "
                         "draws its held-out test pairs on, the photo sets of --no-change")
+    e.add_argument("--viewpoint", type=opt.PROBABILITY, metavar="0..1",
+                   help="with --preset backdrop: test pairs whose references look at the query's surfaces from "
+                        "other directions (annotate synth --viewpoint; default 0)")
     e.add_argument("--no-change", choices=["test", "train"],
                    help="instead: the real no-change photo sets (DIR/hope_nochange), the scenes held out of "
                         "training (test) or trained on; the share of query frames with any mark")

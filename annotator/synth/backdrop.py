@@ -166,10 +166,30 @@ class Stretches:
         return getattr(self, rec)
 
 
+def view_angles(poses: np.ndarray) -> np.ndarray:
+    """(N, N) degrees between the optical axes of N cam_from_world poses."""
+    axes = poses[:, 2, :3]  # the camera's z axis in the world: the rotation's third row
+    return np.degrees(np.arccos(np.clip(axes @ axes.T, -1, 1)))
+
+
+def keep_viewpoints(candidates: list[tuple[float, float, int, int]], viewpoint: float) -> list:
+    """The candidate stretch pairs (overlap, view angle, query start, reference start) a draw takes from.
+    ``viewpoint`` 0: those that see at least 0.75 of the best overlap with the query's surfaces; 1: of those that
+    see half of it, the fifth whose reference frames look at the query's surfaces from the most different
+    directions (each query frame against the reference frame that sees most of it)."""
+    best = max(c[0] for c in candidates)
+    good = [c for c in candidates if c[0] >= (0.75 - 0.25 * viewpoint) * best]
+    if viewpoint == 0:
+        return good
+    widest = sorted(good, key=lambda c: -c[1])  # stable: the draw is the same for the same inputs
+    return widest[:max(1, int(np.ceil((1 - 0.8 * viewpoint) * len(good))))]
+
+
 def choose_stretches(rng: np.random.Generator, n: int, index: np.ndarray, overlap: np.ndarray, split: str,
-                     frames: tuple[int, int]) -> Stretches:
+                     frames: tuple[int, int], viewpoint: float = 0.0, angles: np.ndarray | None = None) -> Stretches:
     """A query stretch (2L consecutive frames: the query its even, the auxiliary its odd ones) and a
-    reference stretch at another time, chosen among those that see most of the query's surfaces."""
+    reference stretch at another time that sees the query's surfaces (``keep_viewpoints``; ``angles``, the
+    ``view_angles`` of the ``index`` frames, with ``viewpoint`` > 0)."""
     windows = split_windows(n, index, overlap)
     if split == "test":
         query_pool = np.zeros(n, bool)
@@ -192,16 +212,19 @@ def choose_stretches(rng: np.random.Generator, n: int, index: np.ndarray, overla
                 for rs in range(ra, rb - 2 * lr + 1, 5):
                     if rs < qs + 2 * lq + MIN_GAP and qs < rs + 2 * lr + MIN_GAP:  # apart in time
                         continue
-                    rows = (index >= qs) & (index < qs + 2 * lq)
-                    cols = (index >= rs) & (index < rs + 2 * lr)
-                    if rows.any() and cols.any():
-                        candidates.append((overlap[np.ix_(rows, cols)].max(1).mean(), qs, rs))
+                    rows = np.flatnonzero((index >= qs) & (index < qs + 2 * lq))
+                    cols = np.flatnonzero((index >= rs) & (index < rs + 2 * lr))
+                    if len(rows) and len(cols):
+                        seen = overlap[np.ix_(rows, cols)]
+                        angle = 0.0 if angles is None else angles[rows, cols[seen.argmax(1)]].mean()
+                        candidates.append((seen.max(1).mean(), angle, qs, rs))
     if not candidates:
         raise InputError(f"no two stretches of {2 * lq} frames apart in time in this sweep's {split} part; "
                          "give fewer --frames or a longer sweep")
-    best = max(c[0] for c in candidates)
-    good = [c for c in candidates if c[0] >= 0.75 * best]
-    _, qs, rs = good[rng.integers(len(good))]
+    if viewpoint > 0 and angles is None:
+        raise ValueError("choose_stretches: viewpoint > 0 needs the frames' view angles")
+    good = keep_viewpoints(candidates, viewpoint)
+    _, _, qs, rs = good[rng.integers(len(good))]
     parity = int(rng.integers(2))
     return Stretches(reference=np.arange(rs + parity, rs + 2 * lr, 2), query=np.arange(qs, qs + 2 * lq, 2),
                      auxiliary=np.arange(qs + 1, qs + 2 * lq, 2))
@@ -515,7 +538,8 @@ def generate_pair(conf: dict, seed_sequence: np.random.SeedSequence, out: Path, 
     rng = np.random.default_rng(seed_sequence)
     sweep = read_sweep(Path(spec["sweep"]))
     index, overlap = sweep_overlap(str(sweep.root))
-    stretches = choose_stretches(rng, len(sweep), index, overlap, spec["split"], tuple(conf["frames"]))
+    stretches = choose_stretches(rng, len(sweep), index, overlap, spec["split"], tuple(conf["frames"]),
+                                 conf["viewpoint"], view_angles(sweep.poses[index]))
     up = up_direction(sweep, stretches.query)
     placer = Placer.build(sweep, stretches, up)
     photos, frames = cutout_sources(Path(spec["cutouts"]), "held-out" if spec["split"] == "test" else "train")

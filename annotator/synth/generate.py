@@ -64,6 +64,7 @@ confs = {
         "size": [320, 240], "fps": 7.5,  # every 4th frame of a 30 fps 7-Scenes sweep
         "frames": [30, 50], "changes": [2, 6], "objects": [4, 8], "heights_m": [0.12, 0.35],
         "lighting_change": 0.15, "noise_std": 1.0, "jpeg_quality": 0, "format": "video",
+        "viewpoint": 0.0,  # 0: the reference stretch among those that see the query's surfaces best; 1: wider
         "relight": 0.0,  # a new directional light on the query (0.3 of it on the auxiliary): its shading's strength
         "backdrop": None,  # {"sweep": DIR, "cutouts": DIR, "split": "train" | "test"}, set by make_conf
     },
@@ -100,11 +101,13 @@ def pair_seed(seed: int, index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([int(seed), int(index)])
 
 
-LATER_SETTINGS = {"relight": 0.0}  # settings added after pairs were cached: hashed only when set otherwise
+# per preset, settings added after its pairs were cached: hashed only when set otherwise
+LATER_SETTINGS = {"backdrop": {"relight": 0.0, "viewpoint": 0.0}}
 
 
 def _conf_hash(conf: dict, seed: int, index: int) -> str:
-    conf = {k: v for k, v in conf.items() if k not in LATER_SETTINGS or v != LATER_SETTINGS[k]}
+    later = LATER_SETTINGS.get(conf.get("preset"), {})
+    conf = {k: v for k, v in conf.items() if k not in later or v != later[k]}
     blob = json.dumps({"conf": conf, "seed": seed, "index": index, "v": GENERATOR_VERSION}, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
