@@ -83,6 +83,11 @@ confs["bundled-real-tuned"] = dict(confs["bundled-real"], train_encoder=0.3, ite
 confs["bundled-real-tuned-2"] = dict(
     confs["bundled-real-tuned"], pairs=dict(confs["bundled-real"]["pairs"], **{"val-backdrop-nochange": 2}),
     iters=1200, seed=5)
+# bundled-real's second stage (--init: its folder) continued with, besides its mix, backdrop pairs whose reference
+# looks at the query's surfaces from other directions (viewpoint 1): the shipped bundled-real's third stage.
+confs["bundled-real-wide"] = dict(
+    confs["bundled-real-tuned-2"], pairs=dict(confs["bundled-real-tuned-2"]["pairs"], **{"train-backdrop-wide": 16}),
+    iters=800, lr=1e-4, seed=6)
 confs["smoke-real"] = dict(
     confs["smoke-segmenter"], pairs={"train-default": 1, "train-backdrop": 1, "val-backdrop": 1},
     synth={"frames": [4, 6], "size": [96, 72]}, no_change_scenes=True,
