@@ -88,6 +88,9 @@ confs["bundled-real-tuned-2"] = dict(
 confs["bundled-real-wide"] = dict(
     confs["bundled-real-tuned-2"], pairs=dict(confs["bundled-real-tuned-2"]["pairs"], **{"train-backdrop-wide": 16}),
     iters=800, lr=1e-4, seed=6)
+# bundled-real-wide with the alignment (P_frame against the exact view overlap) and flow losses weighted 3x: the
+# alignment and confidence heads learning more from the real pairs' exact geometry. Tried, not shipped (model card).
+confs["bundled-real-aligned"] = dict(confs["bundled-real-wide"], align_weight=1.5, flow_weight=0.6, iters=400, seed=7)
 confs["smoke-real"] = dict(
     confs["smoke-segmenter"], pairs={"train-default": 1, "train-backdrop": 1, "val-backdrop": 1},
     synth={"frames": [4, 6], "size": [96, 72]}, no_change_scenes=True,
