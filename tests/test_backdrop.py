@@ -146,6 +146,7 @@ def test_the_sensor_depth_hides_what_is_behind_the_scene():
 def test_stretches_keep_the_held_out_windows_out_of_training(real):
     sweep = backdrop.read_sweep(real / "redkitchen")
     index, overlap = backdrop.sweep_overlap(str(sweep.root))
+    angles = backdrop.view_angles(sweep.poses[index])
     windows = backdrop.split_windows(len(sweep), index, overlap)
     held = np.zeros(len(sweep), bool)
     for a, b in windows.values():
@@ -153,7 +154,8 @@ def test_stretches_keep_the_held_out_windows_out_of_training(real):
     assert windows["query"] == (64, 80)
     for seed in range(4):
         for split in ("train", "test"):
-            s = backdrop.choose_stretches(np.random.default_rng(seed), len(sweep), index, overlap, split, (4, 5))
+            s = backdrop.choose_stretches(np.random.default_rng(seed), len(sweep), index, overlap, angles, split,
+                                          (4, 5))
             assert np.array_equal(s.auxiliary, s.query + 1) and np.all(np.diff(s.query) == 2)
             assert min(abs(s.reference[:, None] - s.query[None]).min(), 99) >= backdrop.MIN_GAP
             frames = np.concatenate([s.reference, s.query, s.auxiliary])
@@ -192,8 +194,8 @@ def test_a_wider_viewpoint_draws_references_that_look_at_the_query_from_other_di
     n, index = 200, np.arange(0, 200, 5)
     overlap = np.ones((len(index), len(index)))
     angles = np.where((index >= 40) & (index < 80), 40.0, 5.0)[None].repeat(len(index), 0)
-    starts = {v: [backdrop.choose_stretches(np.random.default_rng(seed), n, index, overlap, "train", (10, 10), v,
-                                            angles).reference.min() for seed in range(20)] for v in (0.0, 1.0)}
+    starts = {v: [backdrop.choose_stretches(np.random.default_rng(seed), n, index, overlap, angles, "train", (10, 10),
+                                            v).reference.min() for seed in range(20)] for v in (0.0, 1.0)}
     assert all(40 <= s < 80 for s in starts[1.0]) and not all(40 <= s < 80 for s in starts[0.0])
 
 

@@ -179,17 +179,17 @@ def keep_viewpoints(candidates: list[tuple[float, float, int, int]], viewpoint: 
     directions (each query frame against the reference frame that sees most of it)."""
     best = max(c[0] for c in candidates)
     good = [c for c in candidates if c[0] >= (0.75 - 0.25 * viewpoint) * best]
-    if viewpoint == 0:
+    if viewpoint == 0:  # in the order drawn from before the setting existed, so those pairs stay the same
         return good
     widest = sorted(good, key=lambda c: -c[1])  # stable: the draw is the same for the same inputs
     return widest[:max(1, int(np.ceil((1 - 0.8 * viewpoint) * len(good))))]
 
 
-def choose_stretches(rng: np.random.Generator, n: int, index: np.ndarray, overlap: np.ndarray, split: str,
-                     frames: tuple[int, int], viewpoint: float = 0.0, angles: np.ndarray | None = None) -> Stretches:
+def choose_stretches(rng: np.random.Generator, n: int, index: np.ndarray, overlap: np.ndarray, angles: np.ndarray,
+                     split: str, frames: tuple[int, int], viewpoint: float = 0.0) -> Stretches:
     """A query stretch (2L consecutive frames: the query its even, the auxiliary its odd ones) and a
-    reference stretch at another time that sees the query's surfaces (``keep_viewpoints``; ``angles``, the
-    ``view_angles`` of the ``index`` frames, with ``viewpoint`` > 0)."""
+    reference stretch at another time that sees the query's surfaces (``keep_viewpoints``; ``overlap`` and
+    ``angles``, the ``view_angles``, are of the ``index`` frames)."""
     windows = split_windows(n, index, overlap)
     if split == "test":
         query_pool = np.zeros(n, bool)
@@ -216,13 +216,11 @@ def choose_stretches(rng: np.random.Generator, n: int, index: np.ndarray, overla
                     cols = np.flatnonzero((index >= rs) & (index < rs + 2 * lr))
                     if len(rows) and len(cols):
                         seen = overlap[np.ix_(rows, cols)]
-                        angle = 0.0 if angles is None else angles[rows, cols[seen.argmax(1)]].mean()
+                        angle = angles[rows, cols[seen.argmax(1)]].mean()
                         candidates.append((seen.max(1).mean(), angle, qs, rs))
     if not candidates:
         raise InputError(f"no two stretches of {2 * lq} frames apart in time in this sweep's {split} part; "
                          "give fewer --frames or a longer sweep")
-    if viewpoint > 0 and angles is None:
-        raise ValueError("choose_stretches: viewpoint > 0 needs the frames' view angles")
     good = keep_viewpoints(candidates, viewpoint)
     _, _, qs, rs = good[rng.integers(len(good))]
     parity = int(rng.integers(2))
@@ -538,8 +536,8 @@ def generate_pair(conf: dict, seed_sequence: np.random.SeedSequence, out: Path, 
     rng = np.random.default_rng(seed_sequence)
     sweep = read_sweep(Path(spec["sweep"]))
     index, overlap = sweep_overlap(str(sweep.root))
-    stretches = choose_stretches(rng, len(sweep), index, overlap, spec["split"], tuple(conf["frames"]),
-                                 conf["viewpoint"], view_angles(sweep.poses[index]))
+    stretches = choose_stretches(rng, len(sweep), index, overlap, view_angles(sweep.poses[index]), spec["split"],
+                                 tuple(conf["frames"]), conf["viewpoint"])
     up = up_direction(sweep, stretches.query)
     placer = Placer.build(sweep, stretches, up)
     photos, frames = cutout_sources(Path(spec["cutouts"]), "held-out" if spec["split"] == "test" else "train")
