@@ -110,19 +110,24 @@ def test_predict_says_which_keyframes_no_reference_could_be_aligned(tmp_path, ca
     assert printed["unaligned_keyframes"] == [r["frame"] for r in rows if r["aligned_candidates"] == 0]
 
 
-def test_the_channels_last_layout_gives_the_nchw_probabilities():
-    """The predictor runs the convolutions channels-last (faster on CPUs); in float32 its probabilities are the
-    NCHW model's up to rounding."""
+def test_float32_prediction_in_onnxruntime_gives_the_torch_probabilities():
+    """In float32 the predictor runs the change head, decoder and matching projection in onnxruntime and the
+    rest channels-last (both faster on CPUs); its probabilities are the plain NCHW torch model's up to rounding."""
     import torch
+
+    from vscd_model.onnx_heads import OnnxModule
 
     _, ref = read_keyframes(EXAMPLE / "reference.mp4", 8)
     _, query = read_keyframes(EXAMPLE / "query.mp4", 8)
     model, _ = load_model("bundled")
     predictor = VSCDPredictor(model, precision="float32")
+    assert all(isinstance(m, OnnxModule) for m in (predictor.model.change_head, predictor.model.decoder,
+                                                    predictor.model.match_proj))
+    assert not isinstance(model.decoder, OnnxModule)  # the model itself keeps its torch modules
     conv = next(m for m in model.modules() if isinstance(m, torch.nn.Conv2d) and m.weight.shape[-1] > 1)
     assert conv.weight.is_contiguous(memory_format=torch.channels_last)
     fast = predictor.predict(ref, query)
-    model.to(memory_format=torch.contiguous_format)
+    predictor.model = model.to(memory_format=torch.contiguous_format)
     plain = predictor.predict(ref, query)
     assert fast.candidates == plain.candidates
     assert np.abs(fast.probs - plain.probs).max() < 1e-4 and fast.probs.max() > 0.5

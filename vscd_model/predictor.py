@@ -8,7 +8,8 @@ fast one on CPUs: in float32 a 32-keyframe pair 1.2× faster than in NCHW, proba
 NCHW's). Where the CPU computes bfloat16 in hardware (AVX512-BF16 / AMX) the encoder and stages 2-3 run
 under bfloat16 autocast (the decoder is 5× faster than in float32; masks differ from float32's on about
 one pixel in 10⁴); the correlation, fusion weights and residual stay float32 either way. ``precision``
-"float32" turns it off."""
+"float32" turns it off; in float32 the change head, decoder and matching projection run in onnxruntime
+(``onnx_heads``: a 32-keyframe pair about 1.1x faster, probabilities within 2e-5 of torch's)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import torch
 
 from vscd_model import transforms
 from vscd_model.modeling.vscdnet import VSCDNet
+from vscd_model.onnx_heads import onnx_heads
 from vscd_model.prior_flow import FlowPrior
 
 
@@ -47,8 +49,9 @@ def resolve_precision(precision: str) -> str:
 
 class VSCDPredictor:
     def __init__(self, model: VSCDNet, chunk: int = 4, precision: str = "auto"):
-        self.model, self.chunk, self.precision = model.eval(), chunk, resolve_precision(precision)
-        self.model.to(memory_format=torch.channels_last)  # oneDNN's fast layout, float32 and bfloat16 alike
+        self.chunk, self.precision = chunk, resolve_precision(precision)
+        model.eval().to(memory_format=torch.channels_last)  # oneDNN's fast layout, float32 and bfloat16 alike
+        self.model = model if self.bfloat16 else onnx_heads(model, torch.get_num_threads())
         self.size = model.encoder.input_size
         self._ref_tokens = self._ref_images = self._prior = self._matching = self._candidates = None
 

@@ -27,8 +27,8 @@ def resize_masks(masks, size: int) -> np.ndarray:
 
 def to_tensor(frames: np.ndarray) -> torch.Tensor:
     """(T, S, S, 3) uint8 → (T, 3, S, S) normalised float32."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
-    return ((x - _MEAN) / _STD).contiguous()
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).contiguous().float()
+    return x.sub_(_MEAN).div_(_STD)  # NCHW first: broadcasting over the permuted layout is 6x slower
 
 
 def to_frame_size(prob: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -90,9 +90,11 @@ class Embedding:
     extra: dict = field(default_factory=dict)
 
 
-def session(path: Path, graph: bytes | None = None, threads: int | None = None):
+def session(path: Path, graph: bytes | None = None, threads: int | None = None, varying_shapes: bool = False):
     """A CPU session of ``path`` (or of ``graph``, a model made from it) with ``threads`` intra-op threads;
-    by default OMP_NUM_THREADS where set (e.g. by Ray for a task), like torch, else all cores."""
+    by default OMP_NUM_THREADS where set (e.g. by Ray for a task), like torch, else all cores. With
+    ``varying_shapes`` (inputs whose sizes change from call to call) no memory plan is kept: one made for a
+    size is redone for the next (VSCDNet's heads: a 32-keyframe pair 2.3 -> 2.05 s, 1.0 -> 0.85 GB)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -101,6 +103,7 @@ def session(path: Path, graph: bytes | None = None, threads: int | None = None):
     # the same cores, and spinning pools starve each other (measured: embedding 72 -> 31 ms, decoding 65 -> 27 ms
     # per call when the two sessions alternate on 2 cores, as propagation does).
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.enable_mem_pattern = not varying_shapes
     try:
         return ort.InferenceSession(graph if graph is not None else str(path), options,
                                     providers=["CPUExecutionProvider"])

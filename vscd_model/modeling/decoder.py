@@ -24,6 +24,7 @@ class QueryGuidedDecoder(nn.Module):
         if len(widths) != steps:
             raise ValueError(f"decoder_widths needs one width per ×2 step: {steps} for token stride {stride}, "
                              f"got {list(widths)}")
+        self.guide_channels = guide_channels
         self.inject = {steps - 2, steps}  # after upsampling to 1/4 and to full resolution
         self.rgb = nn.ModuleDict({str(i): nn.Sequential(nn.Conv2d(guide_channels, rgb_channels, 3, padding=1),
                                                         nn.ReLU(inplace=True))
