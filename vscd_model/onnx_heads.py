@@ -5,8 +5,9 @@ memory, when a float32 ``VSCDPredictor`` is made (about 0.5 s): no second copy o
 step with ``weights.pt``. Why: onnxruntime fuses each convolution with its ReLU and runs them in its blocked
 layout; on a 2-core CPU the decoder runs 1.5x and the change head 1.3x faster than torch's channels-last
 float32 (a whole 32-keyframe prediction about 1.1x: the rest is the encoder, the prior flows and the warps),
-logits within 2e-5 of torch's; the sessions' memory arenas add about 0.13 GB. The correspondence, fusion and warps (grid sampling, index sums)
-stay in torch; under bfloat16 autocast the torch modules run (``VSCDPredictor``)."""
+logits within 2e-5 of torch's; the sessions' memory arenas add about 0.13 GB. The correspondence, fusion
+and warps (grid sampling, index sums) stay in torch; under bfloat16 autocast the torch modules run
+(``VSCDPredictor``)."""
 
 from __future__ import annotations
 

@@ -34,6 +34,32 @@ def frame_f1(pred: np.ndarray, target: np.ndarray) -> float:
     return float(paper_f1(int((p & t).sum()), int((p & ~t).sum()), int((~p & t).sum())))
 
 
+def region_scores(prob: np.ndarray, target: np.ndarray, threshold: float, min_area: float) -> list[tuple[float, bool]]:
+    """(mean probability, true) of every 8-connected region of ``prob >= threshold`` of at least ``min_area`` × the
+    frame: true where at least half of its pixels are changed in ``target`` (a coverage or binary map)."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((prob >= threshold).astype(np.uint8), connectivity=8)
+    changed = target >= 0.5
+    return [(float(prob[pixels].mean()), bool(changed[pixels].mean() >= 0.5))
+            for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area * prob.size
+            for pixels in [labels == i]]
+
+
+SIGHTING_SCORES = tuple(round(0.5 + 0.02 * i, 2) for i in range(25))  # 0.50 … 0.98
+SIGHTING_PRECISION = 0.9  # what the default model's regions of mean probability ≥ 0.9 reach on its validation pairs
+
+
+def sighting_score(scored: list[tuple[float, bool]], precision: float = SIGHTING_PRECISION) -> float:
+    """The lowest mean probability (of ``SIGHTING_SCORES``) from which on at least ``precision`` of a model's
+    regions are true changes: the proposals' bar for an object seen once, calibrated per model (models mark
+    with different confidence: one trained on real images may peak at 0.88 where another reaches 0.95). The
+    highest grid value where none reaches it."""
+    for s in SIGHTING_SCORES:
+        above = [true for score, true in scored if score >= s]
+        if above and np.mean(above) >= precision:
+            return s
+    return SIGHTING_SCORES[-1]
+
+
 def best_setting(score: Callable[[float, float], float], thresholds, min_areas):
     """The (threshold, minimum region size) with the highest ``score`` on the grid (the first on
     a tie), its score, and the whole grid: how the model and the baseline are calibrated."""
