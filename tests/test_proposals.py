@@ -551,3 +551,22 @@ def test_a_tracked_single_view_is_kept_and_flagged_and_one_another_view_shows_is
     assert [t.id for t in kept] == [128] and kept[0].single_view and kept[0].record()["single_view"]
     assert once.status is Status.SINGLE_VIEW and once.confirmed and once.record()["single_view"] is True
     assert seen_elsewhere.status is Status.FEW_KEYFRAMES and not seen_elsewhere.confirmed
+
+
+def test_a_single_sighting_is_confirmed_by_the_proposing_model_s_own_bar():
+    """An object seen once at mean probability 0.89: under the default bar (0.9) it is rejected; with a model whose
+    model.json carries a calibrated bar of 0.88 (``annotate train calibrate``) it is confirmed, and one seen at 0.87
+    is still rejected, the reason naming that bar."""
+    box = (100.0, 80.0, 160.0, 140.0)
+    found = [Candidate("appeared", "query", 2, box, 0.02, 0.89), Candidate("appeared", "query", 3, box, 0.02, 0.87)]
+    frames = {"query": FrameSet("query", Path("unused"), "photos", list(range(6)), (320, 240), (320, 240), None, 6)}
+    features = _SweepFeatures()
+    decided = {}
+    for bar in (None, 0.88):
+        maps = ChangeMaps(0.5, {"appeared": list(range(6))}, {}, bar)
+        proposals = group(confs["vscdnet"], found, maps, frames, {"query": features}, propagate_confs["default"],
+                          {"query": features.global_descriptors()})
+        decided[bar] = {p.frames[0]: p for p in proposals}
+    assert not decided[None][2].confirmed and not decided[None][3].confirmed
+    assert decided[0.88][2].confirmed
+    assert not decided[0.88][3].confirmed and "0.870 < 0.88" in decided[0.88][3].note

@@ -340,3 +340,49 @@ def test_exact_token_flow_carries_reference_pixels_onto_the_query(video_pair, tm
         warped = warp(r_img, torch.from_numpy(flow[n:n + 1]))[0].permute(1, 2, 0).numpy()
         q_img = small(query[q]).numpy()
         assert np.abs(warped - q_img)[v].mean() < 0.6 * np.abs(r_img[0].permute(1, 2, 0).numpy() - q_img)[v].mean()
+
+
+def test_the_bar_for_a_single_sighting_is_where_a_model_s_regions_are_true_as_often_as_the_default_s():
+    from vscd_model.postprocess import region_scores, sighting_score
+
+    prob = np.zeros((40, 40), np.float32)
+    prob[2:10, 2:10] = 0.95   # a changed region
+    prob[20:30, 20:30] = 0.8  # half changed: true
+    prob[2:6, 30:34] = 0.7    # unchanged: false
+    prob[35, 35] = 0.99       # one pixel, under the minimum region
+    target = np.zeros((40, 40), np.float32)
+    target[2:10, 2:10] = 1
+    target[20:25, 20:30] = 1
+    assert sorted(region_scores(prob, target, 0.5, 0.005)) == [(pytest.approx(0.7), False), (pytest.approx(0.8), True),
+                                                               (pytest.approx(0.95), True)]
+    scored = [(0.95, True)] * 9 + [(0.91, False)] + [(0.85, False)] * 3 + [(0.81, True)] * 3
+    assert sighting_score(scored, 0.95) == 0.92  # from 0.92 on 9 of 9 true
+    assert sighting_score(scored, 0.9) == 0.86   # from 0.86 on 9 of 10; from 0.82, 9 of 13
+    assert sighting_score(scored, 0.7) == 0.5    # from 0.5 on 12 of 16: the lowest bar that reaches it
+    assert sighting_score([(0.95, False)], 0.9) == 0.98  # never reached: the highest bar
+
+
+def test_train_calibrate_writes_the_bar_measured_on_the_model_s_own_validation_pairs(smoke_model, tmp_path):
+    import shutil
+
+    from annotator.io.atomic import write_manifest
+    from vscd_model.postprocess import sighting_score
+
+    folder, info = smoke_model
+    copy = tmp_path / "model"
+    shutil.copytree(folder, copy)
+    old = {k: v for k, v in info.items() if k != "sighting_score"}  # a model trained before the bar was calibrated
+    old["threshold"] = 0.2  # (4 training steps mark nothing at 0.5): the bar is measured at the folder's threshold
+    (copy / "model.json").write_text(json.dumps(old))
+    cache = folder.parent / "cache"
+    code = cli(["-q", "train", "calibrate", "--model", str(copy), "--cache", str(cache)])
+    assert code == 2 and "sighting_score" not in json.loads((copy / "model.json").read_text())  # no manifest
+    write_manifest(copy, "train model")
+    assert cli(["-q", "train", "calibrate", "--model", str(copy), "--cache", str(cache)]) == 0
+    card = json.loads((copy / "model.json").read_text())
+    model, _ = load_model(copy)
+    pairs = [p for name, split in card["splits"].items() if name.startswith("val")
+             for p in data.pack_all(data.generate_split(name, split["pairs"], cache, card["synth"], False), 64, cache)]
+    v = train.validate(model, pairs, card["keyframes"], (card["threshold"], card["min_area"]))
+    assert card["sighting_score"] == sighting_score(v["regions"]) and v["regions"]
+    assert {k: card[k] for k in old} == old  # nothing else changed

@@ -45,14 +45,16 @@ def region_scores(prob: np.ndarray, target: np.ndarray, threshold: float, min_ar
 
 
 SIGHTING_SCORES = tuple(round(0.5 + 0.02 * i, 2) for i in range(25))  # 0.50 … 0.98
-SIGHTING_PRECISION = 0.9  # what the default model's regions of mean probability ≥ 0.9 reach on its validation pairs
+# what the default model's regions of mean probability ≥ 0.9 (its bar before calibration) reach on its validation
+# pairs (0.861): each model's bar is where its own regions reach the same
+SIGHTING_PRECISION = 0.86
 
 
 def sighting_score(scored: list[tuple[float, bool]], precision: float = SIGHTING_PRECISION) -> float:
     """The lowest mean probability (of ``SIGHTING_SCORES``) from which on at least ``precision`` of a model's
-    regions are true changes: the proposals' bar for an object seen once, calibrated per model (models mark
-    with different confidence: one trained on real images may peak at 0.88 where another reaches 0.95). The
-    highest grid value where none reaches it."""
+    regions are true changes: the proposals' bar for an object seen once, calibrated per model, as models mark
+    with their own confidence (on their validation pairs the default model's regions reach 86 % from 0.90 on,
+    bundled-real's from 0.88 on). The highest grid value where none reaches it."""
     for s in SIGHTING_SCORES:
         above = [true for score, true in scored if score >= s]
         if above and np.mean(above) >= precision:

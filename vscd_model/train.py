@@ -31,7 +31,8 @@ from vscd_model import data, transforms
 from annotator.synth import backdrop
 from vscd_model.build import CARD, WEIGHTS, build_model, load_model, trainable_state
 from vscd_model.modeling.segmenter_encoder import TunedSegmenterEncoder, make_resizable
-from vscd_model.postprocess import MIN_AREAS, THRESHOLDS, best_setting, binarize, frame_f1
+from vscd_model.postprocess import (MIN_AREAS, THRESHOLDS, best_setting, binarize, frame_f1, region_scores,
+                                   sighting_score)
 from vscd_model.prior_flow import FlowPrior
 
 SMALL_ENCODER = {"name": "small", "embed_dim": 64, "widths": [16, 32, 64], "input_size": 192}
@@ -178,10 +179,11 @@ def reach(model) -> int:
 
 
 @torch.inference_mode()
-def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
+def validate(model, pairs: list[data.PackedPair], keyframes: int, setting: tuple[float, float] | None = None) -> dict:
     """Validation F1 (mean over frames, then pairs) at sigmoid ≥ 0.5 and at the best threshold /
-    minimum region size of the grid (the calibration shipped with the model), and the patch
-    flow's end-point error against the exact flow (with those of no flow and of the prior flow)."""
+    minimum region size of the grid (the calibration shipped with the model), the patch flow's
+    end-point error against the exact flow (with those of no flow and of the prior flow), and the
+    regions' scores and bar for a single sighting at that best setting (or at ``setting``)."""
     model.eval()
     runs, flows = [], []
     for p in pairs:
@@ -197,8 +199,11 @@ def validate(model, pairs: list[data.PackedPair], keyframes: int) -> dict:
 
     (t, a), best, grid = best_setting(f1, THRESHOLDS, MIN_AREAS)
     epe, still, prior = (round(float(x), 3) for x in np.mean(flows, 0)) if flows else (None, None, None)
+    at = setting or (t, a)
+    regions = [r for prob, masks in runs for p, m in zip(prob, masks) for r in region_scores(p, m, *at)]
     return {"f1_at_0.5": grid[(0.5, 0.0)], "f1": best, "threshold": t, "min_area": a, "flow_epe": epe,
-            "no_flow_epe": still, "prior_flow_epe": None if prior is None or np.isnan(prior) else prior}
+            "no_flow_epe": still, "prior_flow_epe": None if prior is None or np.isnan(prior) else prior,
+            "sighting_score": sighting_score(regions), "regions": regions}
 
 
 def _source(split: str) -> str:
@@ -218,6 +223,25 @@ def check_real(conf: dict, real: Path | None) -> None:
     if needs:
         data.no_change_scenes(real, "train")
         backdrop.read_sweep(Path(real) / data.BACKDROP_SWEEP)
+
+
+def _token_cache(model, spec: dict, folder: Path) -> tuple:
+    """(encoder, key): with a frozen encoder, tokens are computed once per frame and cached with the packed pairs
+    under a key of the encoder's settings and of its ONNX file in ``folder``; (None, "") otherwise."""
+    if not model.encoder.frozen:
+        return None, ""
+    blob = json.dumps(spec, sort_keys=True).encode()
+    return model.encoder, hashlib.sha1(blob + ((folder / spec["onnx"]).read_bytes() if "onnx" in spec else b"")
+                                       ).hexdigest()[:12]
+
+
+def _pack_splits(model, spec: dict, folder: Path, pairs: dict[str, int], cache: Path, synth: dict | None,
+                 progress: bool, real: Path | None) -> dict[str, list[data.PackedPair]]:
+    """The splits' pairs generated and packed (their tokens cached: ``_token_cache``)."""
+    encoder, key = _token_cache(model, spec, folder)
+    return {name: data.pack_all(data.generate_split(name, n, cache, synth, progress, real), spec["input_size"],
+                                cache, encoder, key, progress)
+            for name, n in pairs.items()}
 
 
 def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Path | None = None,
@@ -252,18 +276,12 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     parameters = sum(p.numel() for p in model.parameters())  # as it ships: a tuned encoder goes back into its ONNX
     if conf.get("train_encoder"):  # the segmenter's encoder learns too, at this share of the heads' rate
         model.encoder = TunedSegmenterEncoder(model.encoder)
-    encoder, key = None, ""
-    if model.encoder.frozen:  # tokens computed once per frame and cached with the packed pairs
-        encoder = model.encoder
-        blob = json.dumps(spec, sort_keys=True).encode()
-        key = hashlib.sha1(blob + ((out_dir / spec["onnx"]).read_bytes() if "onnx" in spec else b"")).hexdigest()[:12]
     size = spec["input_size"]
     t0 = time.perf_counter()
-    splits = {name: data.pack_all(data.generate_split(name, n, cache, conf.get("synth"), progress, real), size,
-                                  cache, encoder, key, progress)
-              for name, n in conf["pairs"].items()}
+    splits = _pack_splits(model, spec, out_dir, conf["pairs"], cache, conf.get("synth"), progress, real)
     sources = {name: _source(name) for name in splits}
     if conf.get("no_change_scenes"):
+        encoder, key = _token_cache(model, spec, out_dir)
         splits["train-no-change-photos"] = [p for scene in data.no_change_scenes(real, "train")
                                             for p in data.pack_no_change(scene, size, cache, encoder, key)]
         sources["train-no-change-photos"] = "no-change"
@@ -318,11 +336,12 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
     info = {
         "model": conf["model"], "keyframes": conf["val_keyframes"],
         "threshold": calibration["threshold"], "min_area": calibration["min_area"],
-        "val_f1": round(calibration["f1"], 4),
+        "val_f1": round(calibration["f1"], 4), "sighting_score": calibration["sighting_score"],
         "val_flow_epe": calibration["flow_epe"], "val_no_flow_epe": calibration["no_flow_epe"],
         "val_prior_flow_epe": calibration["prior_flow_epe"],
         "splits": {name: {"seed": data.SPLITS[name][0], "preset": data.SPLITS[name][1], "pairs": n}
                    for name, n in conf["pairs"].items()},
+        **({"synth": conf["synth"]} if conf.get("synth") else {}),
         **({"no_change_photos": [str(Path(s).name) for s in data.no_change_scenes(real, "train")]}
            if conf.get("no_change_scenes") else {}),
         "train": {k: conf[k] for k in ("query_frames", "ref_frames", "iters", "lr", "weight_decay", "align_weight",
@@ -337,3 +356,26 @@ def main(conf: dict, out_dir: Path, cache: Path, progress: bool = True, init: Pa
         torch.save(best_state, tmp)
     write_json(out_dir / CARD, info)
     return info
+
+
+def calibrate(folder: Path, cache: Path, real: Path | None = None, progress: bool = True) -> dict:
+    """Measure a model folder's bar for a single sighting (``postprocess.sighting_score``, on the regions of its
+    own threshold and minimum region) on its validation pairs (the splits its model.json names, generated anew
+    where the cache lacks them) and write it into its model.json: for a model trained before the bar was
+    calibrated. The weights, threshold and minimum region stay; the result gives the validation F1 measured
+    beside the recorded one (they differ where the generator has changed since the model was trained)."""
+    folder = Path(folder)
+    model, info = load_model(folder)
+    val = {name: split["pairs"] for name, split in info["splits"].items() if name.startswith("val")}
+    if any(data.SPLITS[name][1] == "backdrop" for name in val) and real is None:
+        raise InputError(f"{folder}: its validation pairs are drawn on real frames: give --real DIR "
+                         "(e.g. ../shared/data/real_train)")
+    splits = _pack_splits(model, info["model"]["encoder"], folder, val, cache, info.get("synth"), progress, real)
+    setting = (info.get("threshold", 0.5), info.get("min_area", 0.0))
+    v = validate(model, [p for ps in splits.values() for p in ps], info["keyframes"], setting)
+    info["sighting_score"] = v["sighting_score"]
+    write_json(folder / CARD, info)
+    true = [t for score, t in v["regions"] if score >= v["sighting_score"]]
+    return {"model": str(folder), "sighting_score": v["sighting_score"], "regions": len(v["regions"]),
+            "regions_above": len(true), "precision_above": round(float(np.mean(true)), 3) if true else None,
+            "val_f1": round(v["f1"], 4), "recorded_val_f1": info["val_f1"]}

@@ -91,6 +91,23 @@ def cmd_train_model(args) -> None:
           f"{info['best_val_f1']:.3f}; wrote {args.out}/weights.pt, {args.out}/model.json")
 
 
+def cmd_train_calibrate(args) -> None:
+    from annotator.io.atomic import foreign_files
+    from vscd_model import train
+    from vscd_model.build import CARD, require_model_folder
+
+    folder = require_model_folder(args.model)
+    if CARD in foreign_files(folder, "train model") and not args.force:
+        raise InputError(f"{folder / CARD}: not written by 'annotate train model' here (no manifest of it, as in a "
+                         "shipped model's folder); give --force to write the bar into it")
+    res = train.calibrate(folder, args.cache, args.real, progress=not args.quiet)
+    true = "none" if res["precision_above"] is None else f"{res['precision_above']:.0%}"
+    print(f"bar for a single sighting {res['sighting_score']}: {res['regions_above']} of {res['regions']} validation "
+          f"regions reach it, {true} of them true changes (validation F1 {res['val_f1']}, recorded "
+          f"{res['recorded_val_f1']}); wrote {folder / CARD}")
+    print(json.dumps(res))
+
+
 def cmd_eval_model(args) -> None:
     from vscd_model import evaluate
 
@@ -197,6 +214,20 @@ def add_commands(sub, train, evaluate, bench) -> None:
     t.add_argument("--lr", type=opt.number(0, 1, lo_open=True), help="peak learning rate (default: the conf's)")
     opt.add_force(t)
     t.set_defaults(func=cmd_train_model)
+
+    c = train.add_parser("calibrate", help="measure a VSCDNet folder's bar for a single sighting (the automatic "
+                                           "proposals') on its own validation pairs and write it into its model.json",
+                         description="For a model trained before the bar was calibrated: the lowest mean probability "
+                                     "from which on its validation regions are true changes as often as the default "
+                                     "model's from 0.9 on. Weights, threshold and minimum region stay.")
+    c.add_argument("--model", required=True, help="a folder written by 'annotate train model' (a shipped name "
+                                                  "with --force)")
+    opt.add_cache(c, "vscd", "generated and packed validation pairs")
+    c.add_argument("--real", type=Path, metavar="DIR",
+                   help="the real training data (e.g. ../shared/data/real_train), for a model validated on "
+                        "real-backdrop pairs")
+    opt.add_force(c)
+    c.set_defaults(func=cmd_train_calibrate)
 
     e = evaluate.add_parser("model", help="VSCDNet, its ablations and the image baseline on held-out generated pairs")
     opt.add_held_out_pairs(e, 6)

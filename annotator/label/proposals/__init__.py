@@ -17,9 +17,10 @@ objects together). Candidates on neighbouring keyframes of one recording are the
 feature motion between the two frames carries one box onto the other (box IoU ≥ ``link_iou``; the carried
 box cut by the frame's border, as the region there is). A group is **confirmed** when it is seen on ≥
 ``confirm_frames`` keyframes (fewer on a recording with fewer keyframes than ``keyframes``:
-:func:`needed`) or once with a mean probability ≥ ``confirm_score``; it becomes an object prompted on
-every keyframe it was seen on — by the region's box, or by a click at the region's deepest point where
-that box prompts only a part of an object (:func:`click_parts`) — and is propagated like a person's
+:func:`needed`) or once with a mean probability at the proposing model's own bar (its model.json's
+``sighting_score``; ``confirm_score`` for a folder without one: :func:`grouping.confirm_score`); it becomes
+an object prompted on every keyframe it was seen on — by the region's box, or by a click at the region's
+deepest point where that box prompts only a part of an object (:func:`click_parts`) — and is propagated like a person's
 prompt. A propagated object is then checked against the evidence once more (:func:`keyframe_evidence`):
 where VSCDNet marks its mask (mean probability inside ≥ ``min_evidence``; ≥ ``clicked_evidence`` on a
 keyframe prompted by a click on a part: :func:`evidence_bars`) on fewer than half of its keyframes, the

@@ -33,6 +33,7 @@ class ChangeMaps:
     threshold: float  # the model's calibrated mask threshold
     frames: dict[str, list[int]]  # run -> its source keyframes
     probs: dict[str, np.ndarray]  # run -> (keyframes, H, W) uint8
+    sighting_score: float | None = None  # the model's calibrated bar for a single sighting (None: not calibrated)
 
     def on(self, run: str, frame: int) -> np.ndarray | None:
         """The probability map (float) of ``run`` on source ``frame``, or None where it is not a keyframe."""
@@ -58,7 +59,7 @@ def main(conf: dict, recordings: dict[str, Path], out: Path, progress: bool = Tr
     def load(saved) -> ChangeMaps:
         meta = json.loads(str(saved["meta"]))
         return ChangeMaps(meta["threshold"], {r: meta["frames"][r] for r in runs},
-                          {r: saved[f"probs_{r}"] for r in runs})
+                          {r: saved[f"probs_{r}"] for r in runs}, meta["sighting_score"])
 
     def build() -> tuple[ChangeMaps, dict[str, np.ndarray]]:
         from vscd_model.build import load_model, mask_settings
@@ -73,8 +74,9 @@ def main(conf: dict, recordings: dict[str, Path], out: Path, progress: bool = Tr
             pred = predict_pair(predictor, recordings[ref], recordings[query], conf["keyframes"], progress)
             frames[run] = [int(f) for f in pred.query_frames]
             probs[run] = np.round(np.asarray(pred.probs) * 255).astype(np.uint8)
-        meta = json.dumps({"threshold": float(threshold), "frames": frames})
-        return ChangeMaps(float(threshold), frames, probs), {"meta": np.array(meta),
+        sighting = info.get("sighting_score")
+        meta = json.dumps({"threshold": float(threshold), "frames": frames, "sighting_score": sighting})
+        return ChangeMaps(float(threshold), frames, probs, sighting), {"meta": np.array(meta),
                                                             **{f"probs_{r}": v for r, v in probs.items()}}
 
     return cached_npz(Path(out) / "change_maps.npz", key, load, build)

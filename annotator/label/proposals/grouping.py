@@ -24,6 +24,12 @@ def needed(conf: dict, maps: ChangeMaps, kind: str) -> int:
     return max(2, min(conf["confirm_frames"], round(conf["confirm_frames"] * share)))
 
 
+def confirm_score(conf: dict, maps: ChangeMaps) -> float:
+    """The mean probability that confirms an object seen once: the model's own calibrated bar where its
+    model.json has one (``annotate train calibrate``), else ``confirm_score``."""
+    return conf["confirm_score"] if maps.sighting_score is None else maps.sighting_score
+
+
 def alike(conf: dict, fs: FrameSet, descriptors: np.ndarray | None, keyframes: list[int]) -> dict[int, set[int]]:
     """Per source keyframe, the ``link_views`` other ``keyframes`` most alike to it by retrieval (``descriptors``:
     the recording's global descriptors per working frame; None: no retrieval, no such views)."""
@@ -108,9 +114,9 @@ def group(conf: dict, found: list[Candidate], maps: ChangeMaps, frames: dict[str
         if veto >= conf["veto"]:
             p.decide(Status.DISAPPEARED_PLACE,
                      f"rejected: the place of a disappeared object (auxiliary → query {veto:.2f})")
-        elif len(seen) < needed(conf, maps, best.kind) and score < conf["confirm_score"]:
+        elif len(seen) < needed(conf, maps, best.kind) and score < confirm_score(conf, maps):
             p.decide(Status.UNCONFIRMED, f"rejected: seen on {len(seen)} keyframe(s), best mean probability "
-                                         f"{score:.2f} < {conf['confirm_score']}")
+                                         f"{score:.3f} < {confirm_score(conf, maps)}")
         elif len(seen) < needed(conf, maps, best.kind) and len(maps.frames.get(best.kind, [])) < conf["keyframes"]:
             # confident, seen too rarely on a recording of a few views: does another view show its place? (In a
             # video's keyframes every place is seen again, so one sighting there is no single view.)
