@@ -367,9 +367,11 @@ def calibrate(folder: Path, cache: Path, real: Path | None = None, progress: boo
     folder = Path(folder)
     model, info = load_model(folder)
     val = {name: split["pairs"] for name, split in info["splits"].items() if name.startswith("val")}
-    if any(data.SPLITS[name][1] == "backdrop" for name in val) and real is None:
-        raise InputError(f"{folder}: its validation pairs are drawn on real frames: give --real DIR "
-                         "(e.g. ../shared/data/real_train)")
+    if any(data.SPLITS[name][1] == "backdrop" for name in val):
+        if real is None:
+            raise InputError(f"{folder}: its validation pairs are drawn on real frames: give --real DIR "
+                             "(e.g. ../shared/data/real_train)")
+        backdrop.read_sweep(Path(real) / data.BACKDROP_SWEEP)  # a wrong folder is refused before any work
     splits = _pack_splits(model, info["model"]["encoder"], folder, val, cache, info.get("synth"), progress, real)
     setting = (info.get("threshold", 0.5), info.get("min_area", 0.0))
     v = validate(model, [p for ps in splits.values() for p in ps], info["keyframes"], setting)
