@@ -217,9 +217,11 @@ def add_commands(sub, train, evaluate, bench) -> None:
 
     c = train.add_parser("calibrate", help="measure a VSCDNet folder's bar for a single sighting (the automatic "
                                            "proposals') on its own validation pairs and write it into its model.json",
-                         description="For a model trained before the bar was calibrated: the lowest mean probability "
-                                     "from which on its validation regions are true changes as often as the default "
-                                     "model's from 0.9 on. Weights, threshold and minimum region stay.")
+                         description="The automatic proposals confirm an object seen once when its mean probability "
+                                     "reaches the proposing model's bar: the lowest from which on that model's "
+                                     "validation regions are true changes as often (86 %) as the default model's "
+                                     "from 0.9 on. 'train model' measures it; this adds it to an older folder. "
+                                     "Weights, threshold and minimum region stay.")
     c.add_argument("--model", required=True, help="a folder written by 'annotate train model' (a shipped name "
                                                   "with --force)")
     opt.add_cache(c, "vscd", "generated and packed validation pairs")
