@@ -377,7 +377,7 @@ def calibrate(folder: Path, cache: Path, real: Path | None = None, progress: boo
     v = validate(model, [p for ps in splits.values() for p in ps], info["keyframes"], setting)
     info["sighting_score"] = v["sighting_score"]
     write_json(folder / CARD, info)
-    true = [t for score, t in v["regions"] if score >= v["sighting_score"]]
+    above = [true for score, true in v["regions"] if score >= v["sighting_score"]]
     return {"model": str(folder), "sighting_score": v["sighting_score"], "regions": len(v["regions"]),
-            "regions_above": len(true), "precision_above": round(float(np.mean(true)), 3) if true else None,
+            "regions_above": len(above), "precision_above": round(float(np.mean(above)), 3) if above else None,
             "val_f1": round(v["f1"], 4), "recorded_val_f1": info["val_f1"]}

@@ -101,9 +101,9 @@ def cmd_train_calibrate(args) -> None:
         raise InputError(f"{folder / CARD}: not written by 'annotate train model' here (no manifest of it, as in a "
                          "shipped model's folder); give --force to write the bar into it")
     res = train.calibrate(folder, args.cache, args.real, progress=not args.quiet)
-    true = "none" if res["precision_above"] is None else f"{res['precision_above']:.0%}"
+    precision = "none" if res["precision_above"] is None else f"{res['precision_above']:.0%}"
     print(f"bar for a single sighting {res['sighting_score']}: {res['regions_above']} of {res['regions']} validation "
-          f"regions reach it, {true} of them true changes (validation F1 {res['val_f1']}, recorded "
+          f"regions reach it, {precision} of them true changes (validation F1 {res['val_f1']}, recorded "
           f"{res['recorded_val_f1']}); wrote {folder / CARD}")
     print(json.dumps(res))
 

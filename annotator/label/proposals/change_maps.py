@@ -59,7 +59,7 @@ def main(conf: dict, recordings: dict[str, Path], out: Path, progress: bool = Tr
     def load(saved) -> ChangeMaps:
         meta = json.loads(str(saved["meta"]))
         return ChangeMaps(meta["threshold"], {r: meta["frames"][r] for r in runs},
-                          {r: saved[f"probs_{r}"] for r in runs}, meta["sighting_score"])
+                          {r: saved[f"probs_{r}"] for r in runs}, meta.get("sighting_score"))
 
     def build() -> tuple[ChangeMaps, dict[str, np.ndarray]]:
         from vscd_model.build import load_model, mask_settings
